@@ -1,0 +1,1 @@
+//! Constrained battery MPC (DESIGN §5), solved with Clarabel. Owned by the energy work.

@@ -1,0 +1,63 @@
+//! The one error type of the crate. Each variant maps to its own Python exception class
+//! (see `python/errors.rs`); input errors name the offending argument.
+
+use thiserror::Error;
+
+/// Everything that can go wrong in `mpc-core`.
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum MpcError {
+    /// An array has the wrong number of dimensions or a size that does not match the others.
+    #[error("{arg}: {msg}")]
+    Shape { arg: String, msg: String },
+
+    /// An array holds NaN or ±inf.
+    #[error("{arg}: contains NaN or inf at flat index {index}")]
+    NonFinite { arg: String, index: usize },
+
+    /// A matrix that must be symmetric positive (semi)definite is not.
+    #[error("{arg}: {msg}")]
+    NotPositiveDefinite { arg: String, msg: String },
+
+    /// A prediction horizon below 1.
+    #[error("{arg}: horizon must be >= 1, got {value}")]
+    InvalidHorizon { arg: String, value: i64 },
+
+    /// A scalar parameter outside its admissible range (capacity <= 0, SoC outside [0, 1], ...).
+    #[error("{arg}: {msg}")]
+    InvalidParameter { arg: String, msg: String },
+
+    /// The DARE has no stabilizing solution (or the one found failed verification).
+    #[error("no stabilizing DARE solution: {msg} (relative residual {residual:.3e}, spectral radius of A-BK {spectral_radius:.6})")]
+    NotStabilizable { msg: String, residual: f64, spectral_radius: f64 },
+
+    /// An iterative method stopped before meeting its tolerance.
+    #[error("{method} did not converge after {iterations} iterations (relative change {change:.3e})")]
+    NoConvergence { method: String, iterations: usize, change: f64 },
+
+    /// The QP solver reported a failure; the caller received the documented fallback.
+    #[error("QP solver failed with status {status}")]
+    Solver { status: String },
+
+    /// A bug: a panic caught at the boundary.
+    #[error("internal error (please report): {0}")]
+    Internal(String),
+}
+
+pub type Result<T> = std::result::Result<T, MpcError>;
+
+impl MpcError {
+    pub(crate) fn shape(arg: &str, msg: impl Into<String>) -> Self {
+        MpcError::Shape { arg: arg.to_string(), msg: msg.into() }
+    }
+    pub(crate) fn param(arg: &str, msg: impl Into<String>) -> Self {
+        MpcError::InvalidParameter { arg: arg.to_string(), msg: msg.into() }
+    }
+}
+
+/// Fails with `NonFinite` naming `arg` if any value is NaN or infinite.
+pub fn check_finite(arg: &str, values: &[f64]) -> Result<()> {
+    match values.iter().position(|v| !v.is_finite()) {
+        Some(index) => Err(MpcError::NonFinite { arg: arg.to_string(), index }),
+        None => Ok(()),
+    }
+}

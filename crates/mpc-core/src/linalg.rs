@@ -1,0 +1,74 @@
+//! Small dense helpers shared by the modules: conversions between nalgebra matrices and the
+//! row-major flat buffers used in hot loops, symmetric checks, and tight mat-vec kernels.
+
+use nalgebra::DMatrix;
+
+use crate::error::{check_finite, MpcError, Result};
+
+/// Builds an `rows x cols` matrix from a row-major slice; checks the length and finiteness.
+pub fn from_row_major(arg: &str, data: &[f64], rows: usize, cols: usize) -> Result<DMatrix<f64>> {
+    if data.len() != rows * cols {
+        return Err(MpcError::shape(arg, format!("expected {rows}x{cols} = {} values, got {}", rows * cols, data.len())));
+    }
+    check_finite(arg, data)?;
+    Ok(DMatrix::from_row_slice(rows, cols, data))
+}
+
+/// Row-major copy of a matrix (the layout of every hot loop in this crate).
+pub fn to_row_major(m: &DMatrix<f64>) -> Vec<f64> {
+    let mut out = Vec::with_capacity(m.nrows() * m.ncols());
+    for i in 0..m.nrows() {
+        for j in 0..m.ncols() {
+            out.push(m[(i, j)]);
+        }
+    }
+    out
+}
+
+/// Largest |m_ij - m_ji| relative to max(1, max |m_ij|).
+pub fn asymmetry(m: &DMatrix<f64>) -> f64 {
+    let scale = m.amax().max(1.0);
+    (m - m.transpose()).amax() / scale
+}
+
+/// `(m + m') / 2`.
+pub fn symmetrize(m: &DMatrix<f64>) -> DMatrix<f64> {
+    (m + m.transpose()) * 0.5
+}
+
+/// `y += alpha * M x` with `M` row-major `rows x x.len()`.
+#[inline]
+pub fn gemv_acc(y: &mut [f64], m: &[f64], x: &[f64], alpha: f64) {
+    let cols = x.len();
+    for (i, yi) in y.iter_mut().enumerate() {
+        let row = &m[i * cols..(i + 1) * cols];
+        let mut acc = 0.0;
+        for (a, b) in row.iter().zip(x) {
+            acc += a * b;
+        }
+        *yi += alpha * acc;
+    }
+}
+
+/// `x' M x` with `M` row-major `n x n`.
+#[inline]
+pub fn quad_form(m: &[f64], x: &[f64]) -> f64 {
+    let n = x.len();
+    let mut total = 0.0;
+    for i in 0..n {
+        let row = &m[i * n..(i + 1) * n];
+        let mut acc = 0.0;
+        for (a, b) in row.iter().zip(x) {
+            acc += a * b;
+        }
+        total += x[i] * acc;
+    }
+    total
+}
+
+/// Spectral radius of a square matrix, through a real Schur decomposition.
+pub fn spectral_radius(m: &DMatrix<f64>) -> Option<f64> {
+    let schur = nalgebra::linalg::Schur::try_new(m.clone(), 1e-14, 10_000)?;
+    let eig = schur.complex_eigenvalues();
+    Some(eig.iter().map(|z| z.norm()).fold(0.0, f64::max))
+}

@@ -1,0 +1,173 @@
+//! Closed-form unconstrained LQ MPC with terminal cost P (the DARE solution).
+//!
+//! With predictions `w_hat_{t..t+h-1|t}` the finite-horizon problem with terminal cost `P` is
+//! solved exactly by `u_t = -K x_t - sum_{j<h} G_j w_hat_{t+j|t}`, with `S = R + B'PB`,
+//! `K = S^{-1} B'PA`, `F = A - BK` and `G_j = S^{-1} B' (F')^j P`. Everything is precomputed
+//! once; `act` and the rollouts only do small mat-vec products on row-major buffers.
+
+use nalgebra::DMatrix;
+
+use crate::error::{check_finite, MpcError, Result};
+use crate::linalg::{gemv_acc, symmetrize, to_row_major};
+use crate::riccati::solve_dare;
+
+/// A linear-quadratic MPC controller for `x+ = A x + B u + w`, cost `x'Qx + u'Ru`.
+#[derive(Debug, Clone)]
+pub struct LqMpc {
+    pub(crate) n: usize,
+    pub(crate) m: usize,
+    pub(crate) horizon: usize,
+    pub a: DMatrix<f64>,
+    pub b: DMatrix<f64>,
+    pub q: DMatrix<f64>,
+    pub r: DMatrix<f64>,
+    pub p: DMatrix<f64>,
+    pub s: DMatrix<f64>,
+    pub k: DMatrix<f64>,
+    pub f: DMatrix<f64>,
+    pub h: DMatrix<f64>,
+    // Row-major copies for the hot loops.
+    pub(crate) a_rm: Vec<f64>,
+    pub(crate) b_rm: Vec<f64>,
+    pub(crate) q_rm: Vec<f64>,
+    pub(crate) r_rm: Vec<f64>,
+    pub(crate) p_rm: Vec<f64>,
+    pub(crate) h_rm: Vec<f64>,
+    pub(crate) k_rm: Vec<f64>,
+    /// `F'` (n x n), for the backward recursion of the offline optimum.
+    pub(crate) ft_rm: Vec<f64>,
+    /// `S^{-1} B'` (m x n).
+    pub(crate) sinv_bt_rm: Vec<f64>,
+    /// `G_j`, j < horizon, each m x n, stacked.
+    pub(crate) gains_rm: Vec<f64>,
+    /// `(F')^j P`, j < horizon, each n x n, stacked.
+    pub(crate) ftp_rm: Vec<f64>,
+}
+
+impl LqMpc {
+    /// Solves the DARE and precomputes all gains. `horizon` is k >= 1.
+    pub fn new(a: DMatrix<f64>, b: DMatrix<f64>, q: DMatrix<f64>, r: DMatrix<f64>, horizon: i64) -> Result<Self> {
+        if horizon < 1 {
+            return Err(MpcError::InvalidHorizon { arg: "horizon".into(), value: horizon });
+        }
+        if horizon > 1_000_000 {
+            return Err(MpcError::param("horizon", format!("{horizon} is unreasonably large (max 1000000)")));
+        }
+        let horizon = horizon as usize;
+        let p = solve_dare(&a, &b, &q, &r)?;
+        let (n, m) = (a.nrows(), b.ncols());
+        let q = symmetrize(&q);
+        let r = symmetrize(&r);
+        let s = symmetrize(&(&r + b.transpose() * &p * &b));
+        let chol = s.clone().cholesky().ok_or_else(|| MpcError::NotPositiveDefinite { arg: "R + B'PB".into(), msg: "not positive definite".into() })?;
+        let sinv_bt = chol.solve(&b.transpose());
+        let k = &sinv_bt * &p * &a;
+        let f = &a - &b * &k;
+        let h = symmetrize(&(&b * &sinv_bt));
+        let ft = f.transpose();
+        let mut gains_rm = Vec::with_capacity(horizon * m * n);
+        let mut ftp_rm = Vec::with_capacity(horizon * n * n);
+        let mut ftj_p = p.clone();
+        for _ in 0..horizon {
+            gains_rm.extend(to_row_major(&(&sinv_bt * &ftj_p)));
+            ftp_rm.extend(to_row_major(&ftj_p));
+            ftj_p = &ft * &ftj_p;
+        }
+        Ok(LqMpc {
+            n,
+            m,
+            horizon,
+            a_rm: to_row_major(&a),
+            b_rm: to_row_major(&b),
+            q_rm: to_row_major(&q),
+            r_rm: to_row_major(&r),
+            p_rm: to_row_major(&p),
+            h_rm: to_row_major(&h),
+            k_rm: to_row_major(&k),
+            ft_rm: to_row_major(&ft),
+            sinv_bt_rm: to_row_major(&sinv_bt),
+            gains_rm,
+            ftp_rm,
+            a,
+            b,
+            q,
+            r,
+            p,
+            s,
+            k,
+            f,
+            h,
+        })
+    }
+
+    pub fn n(&self) -> usize {
+        self.n
+    }
+    pub fn m(&self) -> usize {
+        self.m
+    }
+    pub fn horizon(&self) -> usize {
+        self.horizon
+    }
+
+    /// Feed-forward gain `G_j` (m x n), row-major.
+    pub fn gain(&self, j: usize) -> &[f64] {
+        let sz = self.m * self.n;
+        &self.gains_rm[j * sz..(j + 1) * sz]
+    }
+
+    /// Writes `u = -K x - sum_{j<h} G_j w_hat_j` into `u`; `w_hat` is h x n row-major, h <= horizon.
+    /// No checks: the public entry points check shapes and values.
+    #[inline]
+    pub(crate) fn act_into(&self, x: &[f64], w_hat: &[f64], h: usize, u: &mut [f64]) {
+        u.iter_mut().for_each(|v| *v = 0.0);
+        gemv_acc(u, &self.k_rm, x, -1.0);
+        let n = self.n;
+        for j in 0..h {
+            gemv_acc(u, self.gain(j), &w_hat[j * n..(j + 1) * n], -1.0);
+        }
+    }
+
+    /// The MPC input at state `x` (n,) with predictions `w_hat` (h x n row-major, 0 <= h <= k).
+    pub fn act(&self, x: &[f64], w_hat: &[f64], h: usize) -> Result<Vec<f64>> {
+        if x.len() != self.n {
+            return Err(MpcError::shape("x", format!("expected length {}, got {}", self.n, x.len())));
+        }
+        if h > self.horizon {
+            return Err(MpcError::shape("w_hat", format!("has {h} rows, more than the horizon {}", self.horizon)));
+        }
+        if w_hat.len() != h * self.n {
+            return Err(MpcError::shape("w_hat", format!("expected {h}x{} values, got {}", self.n, w_hat.len())));
+        }
+        check_finite("x", x)?;
+        check_finite("w_hat", w_hat)?;
+        let mut u = vec![0.0; self.m];
+        self.act_into(x, w_hat, h, &mut u);
+        Ok(u)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rejects_bad_horizon() {
+        let one = DMatrix::from_element(1, 1, 1.0);
+        assert!(matches!(LqMpc::new(one.clone(), one.clone(), one.clone(), one, 0), Err(MpcError::InvalidHorizon { .. })));
+    }
+
+    #[test]
+    fn scalar_act_matches_hand_computation() {
+        // n = m = 1, k = 2: u = -K x - G0 w0 - G1 w1 with G_j = b f^j p / s.
+        let (a, b, q, r) = (1.2, 0.5, 1.0, 0.1);
+        let mpc = LqMpc::new(DMatrix::from_element(1, 1, a), DMatrix::from_element(1, 1, b), DMatrix::from_element(1, 1, q), DMatrix::from_element(1, 1, r), 2).unwrap();
+        let p = mpc.p[(0, 0)];
+        let s = r + b * b * p;
+        let k = b * p * a / s;
+        let f = a - b * k;
+        let u = mpc.act(&[0.3], &[0.1, -0.2], 2).unwrap()[0];
+        let expect = -k * 0.3 - b * p / s * 0.1 - b * f * p / s * (-0.2);
+        assert!((u - expect).abs() < 1e-14);
+    }
+}
