@@ -12,6 +12,7 @@ pub mod linalg;
 pub mod lq_mpc;
 pub mod riccati;
 pub mod rollout;
+pub mod theory;
 
 #[cfg(feature = "python")]
 mod python;

@@ -1,0 +1,147 @@
+//! Shared binding plumbing: numpy input → float64 buffers (any dtype that is real, any
+//! strides), shape checks naming the argument, MpcError → the matching Python exception class,
+//! and running a closure with the GIL released and panics caught.
+
+use std::borrow::Cow;
+use std::panic::{catch_unwind, AssertUnwindSafe};
+
+use crate::MpcError;
+use numpy::ndarray::{Array1, Array2, Array3};
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyArray3, PyReadonlyArrayDyn, PyUntypedArrayMethods};
+use pyo3::prelude::*;
+
+/// The Python exception class (in `instructmpc.errors`) of each error variant.
+fn class_name(e: &MpcError) -> &'static str {
+    match e {
+        MpcError::Shape { .. } => "ShapeError",
+        MpcError::NonFinite { .. } => "NonFiniteError",
+        MpcError::NotPositiveDefinite { .. } => "NotPositiveDefiniteError",
+        MpcError::InvalidHorizon { .. } => "InvalidHorizonError",
+        MpcError::InvalidParameter { .. } => "InvalidParameterError",
+        MpcError::NotStabilizable { .. } => "NotStabilizableError",
+        MpcError::NoConvergence { .. } => "ConvergenceError",
+        MpcError::Solver { .. } => "SolverError",
+        MpcError::Internal(_) => "InternalError",
+    }
+}
+
+/// Converts an `MpcError` into an instance of its Python class.
+pub fn to_pyerr(py: Python<'_>, e: MpcError) -> PyErr {
+    let msg = e.to_string();
+    let made = py
+        .import("instructmpc.errors")
+        .and_then(|m| m.getattr(class_name(&e)))
+        .and_then(|cls| cls.call1((msg.clone(),)));
+    match made {
+        Ok(inst) => PyErr::from_value(inst),
+        // Only when the package's errors module cannot be imported at all.
+        Err(_) => pyo3::exceptions::PyValueError::new_err(msg),
+    }
+}
+
+/// Runs `f` with the GIL released; a panic becomes `InternalError`, never an abort.
+pub fn detached<T, F>(py: Python<'_>, f: F) -> PyResult<T>
+where
+    T: Send,
+    F: FnOnce() -> crate::Result<T> + Send,
+{
+    let out = py.detach(|| catch_unwind(AssertUnwindSafe(f)));
+    match out {
+        Ok(Ok(v)) => Ok(v),
+        Ok(Err(e)) => Err(to_pyerr(py, e)),
+        Err(payload) => {
+            let what = payload
+                .downcast_ref::<&str>()
+                .map(|s| s.to_string())
+                .or_else(|| payload.downcast_ref::<String>().cloned())
+                .unwrap_or_else(|| "panic".to_string());
+            Err(to_pyerr(py, MpcError::Internal(what)))
+        }
+    }
+}
+
+pub fn shape_err(py: Python<'_>, arg: &str, msg: impl Into<String>) -> PyErr {
+    to_pyerr(py, MpcError::Shape { arg: arg.to_string(), msg: msg.into() })
+}
+
+/// A float64 view of any array-like: float64 input is borrowed, anything real is converted.
+pub fn readonly<'py>(obj: &Bound<'py, PyAny>, arg: &str) -> PyResult<PyReadonlyArrayDyn<'py, f64>> {
+    let py = obj.py();
+    if let Ok(a) = obj.extract::<PyReadonlyArrayDyn<'py, f64>>() {
+        return Ok(a);
+    }
+    let np = py.import("numpy")?;
+    let arr = np
+        .call_method1("asarray", (obj,))
+        .map_err(|e| shape_err(py, arg, format!("cannot be converted to an array: {e}")))?;
+    let kind: String = arr.getattr("dtype")?.getattr("kind")?.extract()?;
+    if !matches!(kind.as_str(), "b" | "i" | "u" | "f") {
+        let dtype = arr.getattr("dtype")?.str()?.to_string();
+        return Err(to_pyerr(py, MpcError::InvalidParameter { arg: arg.to_string(), msg: format!("must hold real numbers, got dtype {dtype}") }));
+    }
+    let arr = arr.call_method1("astype", ("float64",))?;
+    arr.extract::<PyReadonlyArrayDyn<'py, f64>>()
+        .map_err(|e| shape_err(py, arg, format!("cannot be read as float64: {e}")))
+}
+
+/// An input array as a row-major float64 buffer plus its shape. C-contiguous float64 input is
+/// not copied; Fortran-ordered or strided input is copied in logical order.
+pub struct Input<'py> {
+    view: PyReadonlyArrayDyn<'py, f64>,
+    pub shape: Vec<usize>,
+}
+
+impl<'py> Input<'py> {
+    pub fn new(obj: &Bound<'py, PyAny>, arg: &str, ndim: usize) -> PyResult<Self> {
+        let view = readonly(obj, arg)?;
+        let shape = view.shape().to_vec();
+        if shape.len() != ndim {
+            return Err(shape_err(obj.py(), arg, format!("must be {ndim}-dimensional, got shape {shape:?}")));
+        }
+        Ok(Input { view, shape })
+    }
+
+    /// Checks each axis against `expected` (None = any), naming `what` the axis must match.
+    pub fn expect(&self, py: Python<'_>, arg: &str, expected: &[(Option<usize>, &str)]) -> PyResult<()> {
+        for (axis, ((want, what), got)) in expected.iter().zip(&self.shape).enumerate() {
+            if let Some(want) = want {
+                if want != got {
+                    return Err(shape_err(py, arg, format!("axis {axis} has length {got}, expected {want} ({what}); shape {:?}", self.shape)));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    pub fn data(&self) -> Cow<'_, [f64]> {
+        if self.view.is_c_contiguous() {
+            if let Ok(s) = self.view.as_slice() {
+                return Cow::Borrowed(s);
+            }
+        }
+        Cow::Owned(self.view.as_array().iter().copied().collect())
+    }
+}
+
+pub fn vec1<'py>(py: Python<'py>, v: Vec<f64>) -> Bound<'py, PyArray1<f64>> {
+    Array1::from_vec(v).into_pyarray(py)
+}
+
+pub fn mat2<'py>(py: Python<'py>, v: Vec<f64>, rows: usize, cols: usize) -> Bound<'py, PyArray2<f64>> {
+    Array2::from_shape_vec((rows, cols), v).expect("buffer length matches shape").into_pyarray(py)
+}
+
+pub fn arr3<'py>(py: Python<'py>, v: Vec<f64>, d0: usize, d1: usize, d2: usize) -> Bound<'py, PyArray3<f64>> {
+    Array3::from_shape_vec((d0, d1, d2), v).expect("buffer length matches shape").into_pyarray(py)
+}
+
+pub fn dmatrix<'py>(py: Python<'py>, m: &nalgebra::DMatrix<f64>) -> Bound<'py, PyArray2<f64>> {
+    mat2(py, crate::linalg::to_row_major(m), m.nrows(), m.ncols())
+}
+
+/// Reads a 2-D array-like into an nalgebra matrix.
+pub fn matrix(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<nalgebra::DMatrix<f64>> {
+    let input = Input::new(obj, arg, 2)?;
+    let data = input.data();
+    Ok(nalgebra::DMatrix::from_row_slice(input.shape[0], input.shape[1], &data))
+}

@@ -1,0 +1,66 @@
+"""instructmpc: model predictive control with language-model disturbance forecasts.
+
+The control core (DARE, closed-form LQ MPC, rollouts, the battery QP) is Rust, in
+``instructmpc._core``; the language-to-distribution module (``instructmpc.l2d``), DPO
+fine-tuning (``instructmpc.finetune``) and the applications (``instructmpc.envs``,
+``instructmpc.experiments``) are Python. Heavy dependencies (torch, transformers, trl) load
+only when a language model is used, so ``import instructmpc`` stays fast.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+from ._core import LqMpc, RolloutResult, __version__, solve_dare
+from .control import perfect_predictions, zero_predictions
+from .errors import (
+    ConvergenceError,
+    InternalError,
+    InvalidHorizonError,
+    InvalidParameterError,
+    MpcError,
+    NonFiniteError,
+    NotPositiveDefiniteError,
+    NotStabilizableError,
+    ShapeError,
+    SolverError,
+)
+
+if TYPE_CHECKING:
+    from .l2d import LanguageToDistribution, ScenarioLibrary
+
+# Names resolved on first use (they pull in the language-model stack lazily).
+_LAZY = {
+    "LanguageToDistribution": "instructmpc.l2d",
+    "ScenarioLibrary": "instructmpc.l2d",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'instructmpc' has no attribute {name!r}")
+
+
+__all__ = [
+    "__version__",
+    "solve_dare",
+    "LqMpc",
+    "RolloutResult",
+    "perfect_predictions",
+    "zero_predictions",
+    "LanguageToDistribution",
+    "ScenarioLibrary",
+    "MpcError",
+    "ShapeError",
+    "NonFiniteError",
+    "NotPositiveDefiniteError",
+    "InvalidHorizonError",
+    "InvalidParameterError",
+    "NotStabilizableError",
+    "ConvergenceError",
+    "SolverError",
+    "InternalError",
+]

@@ -1,0 +1,39 @@
+"""Language-to-Distribution (L2D): scenario library, scoring backends, the L2D module.
+
+Importing this package is cheap: torch and transformers are imported only when a Hugging Face
+backend is created.
+"""
+
+from .backend import ScoringBackend
+from .core import LanguageToDistribution, sanitize_context
+from .errors import (
+    InvalidArgumentError,
+    L2DError,
+    ModelLoadError,
+    ScenarioError,
+    ScoringError,
+    ScoringFallbackWarning,
+)
+from .scenarios import ScenarioLibrary
+
+__all__ = [
+    "HFCausalLMBackend",
+    "InvalidArgumentError",
+    "L2DError",
+    "LanguageToDistribution",
+    "ModelLoadError",
+    "ScenarioError",
+    "ScenarioLibrary",
+    "ScoringBackend",
+    "ScoringError",
+    "ScoringFallbackWarning",
+    "sanitize_context",
+]
+
+
+def __getattr__(name: str) -> object:
+    if name == "HFCausalLMBackend":
+        from .hf import HFCausalLMBackend
+
+        return HFCausalLMBackend
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,0 +1,238 @@
+"""Language-to-Distribution (L2D): contexts -> scenario probabilities -> disturbance predictions."""
+
+from __future__ import annotations
+
+import os
+import re
+import unicodedata
+import warnings
+from collections import OrderedDict
+from collections.abc import Mapping, Sequence
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .backend import ScoringBackend
+from .errors import InvalidArgumentError, ScoringFallbackWarning
+from .scenarios import ScenarioLibrary, as_trajectories
+
+__all__ = ["LanguageToDistribution", "sanitize_context"]
+
+_WS = re.compile(r"\s+")
+
+
+def sanitize_context(text: str, max_chars: int = 2000) -> str:
+    """Make a context safe to splice into the prompt template.
+
+    Control and format characters become spaces, whitespace runs collapse to one space (so a
+    context cannot fake new prompt lines), and the result is cut to ``max_chars`` characters.
+    Non-ASCII letters are kept.
+    """
+    if not isinstance(text, str):
+        raise InvalidArgumentError("contexts", f"each context must be a str, got {type(text).__name__}")
+    cleaned = "".join(
+        " " if unicodedata.category(ch) in ("Cc", "Cf", "Cs", "Co", "Zl", "Zp") else ch for ch in text
+    )
+    cleaned = _WS.sub(" ", cleaned).strip()
+    return cleaned[:max_chars].rstrip()
+
+
+class LanguageToDistribution:
+    """The paper's L2D module ``g_θ``: ``p(s | c)`` from a causal LM, ``ŵ = Σ_s p(s|c) w^s``.
+
+    The prompt of context ``c`` is (DESIGN §4, the paper's template)::
+
+        {task}.\\n
+        Given the current context: {example_1}, the expected scenario is {name_1}.\\n   (few-shot)
+        ...
+        Given the current context: {c}, the expected scenario is
+
+    and the score of scenario ``s`` is the LM's log-probability of the continuation ``" " + s``
+    (sum over tokens if several); a softmax over scenarios gives ``p(s|c)``.
+
+    Args:
+        scenarios: ``{name: (k, n) trajectory}`` or a :class:`ScenarioLibrary`; columns of
+            :meth:`probabilities` follow this order.
+        task: task description, the first line of every prompt.
+        model: ``None`` (bundled SmolLM2-135M-Instruct), a local Hugging Face checkpoint directory
+            or ``.gguf`` file, or any object implementing :class:`ScoringBackend`.
+        examples: few-shot ``(context, scenario name)`` pairs placed before the query.
+        batch_size: contexts per forward pass (Hugging Face backend).
+        cache_size: number of contexts whose probabilities are cached (0 disables the cache).
+        max_context_chars: contexts are cut to this many characters (see :func:`sanitize_context`).
+        fallback: prior used when scoring fails: ``"last_good"`` (most recent successful row,
+            uniform before any) or ``"uniform"``.
+    """
+
+    def __init__(
+        self,
+        scenarios: Mapping[str, ArrayLike] | ScenarioLibrary,
+        task: str,
+        model: str | os.PathLike[str] | ScoringBackend | None = None,
+        *,
+        examples: Sequence[tuple[str, str]] = (),
+        batch_size: int = 16,
+        cache_size: int = 100_000,
+        max_context_chars: int = 2000,
+        fallback: Literal["last_good", "uniform"] = "last_good",
+    ) -> None:
+        if isinstance(scenarios, ScenarioLibrary):
+            self.names: tuple[str, ...] = scenarios.names
+            self.trajectories: NDArray[np.float64] = np.array(scenarios.trajectories)
+        else:
+            self.names, self.trajectories = as_trajectories(scenarios)
+        if not isinstance(task, str) or not task.strip():
+            raise InvalidArgumentError("task", "must be a non-empty string")
+        if fallback not in ("last_good", "uniform"):
+            raise InvalidArgumentError("fallback", f"must be 'last_good' or 'uniform', got {fallback!r}")
+        if not isinstance(cache_size, int) or cache_size < 0:
+            raise InvalidArgumentError("cache_size", f"must be an int >= 0, got {cache_size!r}")
+        if not isinstance(max_context_chars, int) or max_context_chars < 1:
+            raise InvalidArgumentError("max_context_chars", f"must be a positive int, got {max_context_chars!r}")
+        for i, ex in enumerate(examples):
+            if not (isinstance(ex, tuple) and len(ex) == 2 and ex[1] in self.names):
+                raise InvalidArgumentError("examples", f"example {i} must be (context, known scenario name): {ex!r}")
+        self.task = sanitize_context(task, 10_000).rstrip(".")
+        self.examples = tuple((sanitize_context(c, max_context_chars), s) for c, s in examples)
+        self.max_context_chars = max_context_chars
+        self.fallback = fallback
+        self.cache_size = cache_size
+        self.candidates: tuple[str, ...] = tuple(" " + n.strip() for n in self.names)
+        if isinstance(model, ScoringBackend):
+            self.backend: Any = model
+        else:
+            from .hf import HFCausalLMBackend
+
+            self.backend = HFCausalLMBackend(model, batch_size=batch_size)
+        self._cache: OrderedDict[tuple[int, str], NDArray[np.float64]] = OrderedDict()
+        self._last_good: NDArray[np.float64] | None = None
+        self.stats = {"scored": 0, "cache_hits": 0, "fallbacks": 0}
+
+    # -- prompt ---------------------------------------------------------------------------
+    @property
+    def prefix(self) -> str:
+        """The prompt part shared by every context (task + few-shot examples)."""
+        lines = [self.task + "."]
+        lines += [self._query(c) + " " + s.strip() + "." for c, s in self.examples]
+        return "\n".join(lines) + "\n"
+
+    @staticmethod
+    def _query(context: str) -> str:
+        return f"Given the current context: {context}, the expected scenario is"
+
+    def suffix(self, context: str) -> str:
+        """The context-specific end of the prompt (after sanitizing)."""
+        return self._query(sanitize_context(context, self.max_context_chars))
+
+    def prompt(self, context: str) -> str:
+        """The full prompt for ``context`` (what the LM sees; DPO trains on the same text)."""
+        return self.prefix + self.suffix(context)
+
+    def candidate(self, name: str) -> str:
+        """The continuation scored for scenario ``name`` (``" " + name``)."""
+        try:
+            return self.candidates[self.names.index(name)]
+        except ValueError:
+            raise InvalidArgumentError("name", f"unknown scenario {name!r}") from None
+
+    # -- scoring --------------------------------------------------------------------------
+    @property
+    def k(self) -> int:
+        return int(self.trajectories.shape[1])
+
+    @property
+    def n(self) -> int:
+        return int(self.trajectories.shape[2])
+
+    def clear_cache(self) -> None:
+        """Forget cached probabilities (done automatically when the backend's version changes)."""
+        self._cache.clear()
+
+    def _prior(self) -> NDArray[np.float64]:
+        if self.fallback == "last_good" and self._last_good is not None:
+            return self._last_good.copy()
+        return np.full(len(self.names), 1.0 / len(self.names))
+
+    def logits(self, contexts: Sequence[str]) -> NDArray[np.float64]:
+        """Raw ``(B, S)`` candidate log-probabilities from the backend (no cache, no fallback)."""
+        ctx = self._check_contexts(contexts)
+        return np.asarray(self.backend.score(self.prefix, [self._query(c) for c in ctx], self.candidates))
+
+    def _check_contexts(self, contexts: Sequence[str]) -> list[str]:
+        if isinstance(contexts, str):
+            raise InvalidArgumentError("contexts", "expected a list of strings, got a single str")
+        try:
+            items = list(contexts)
+        except TypeError:
+            raise InvalidArgumentError("contexts", f"expected a list of strings, got {type(contexts).__name__}") from None
+        return [sanitize_context(c, self.max_context_chars) for c in items]
+
+    def probabilities(self, contexts: Sequence[str]) -> NDArray[np.float64]:
+        """``p(s | c)`` for a batch of contexts.
+
+        Args:
+            contexts: ``B`` strings (any content; see :func:`sanitize_context`).
+
+        Returns:
+            ``(B, S)`` float64, each row a probability vector in the scenarios' order.
+
+        A scoring failure does not raise: the rows that could not be scored get the prior
+        (``fallback``) and a :class:`ScoringFallbackWarning` is emitted.
+        """
+        ctx = self._check_contexts(contexts)
+        version = int(getattr(self.backend, "version", 0))
+        out = np.empty((len(ctx), len(self.names)), dtype=np.float64)
+        todo: dict[str, list[int]] = {}
+        for i, c in enumerate(ctx):
+            hit = self._cache.get((version, c)) if self.cache_size else None
+            if hit is not None:
+                self._cache.move_to_end((version, c))
+                out[i] = hit
+                self.stats["cache_hits"] += 1
+            else:
+                todo.setdefault(c, []).append(i)
+        if todo:
+            uniq = list(todo)
+            try:
+                lp = np.asarray(
+                    self.backend.score(self.prefix, [self._query(c) for c in uniq], self.candidates),
+                    dtype=np.float64,
+                )
+                if lp.shape != (len(uniq), len(self.names)) or not np.all(np.isfinite(lp)):
+                    raise ValueError(f"backend returned an invalid array of shape {lp.shape}")
+            except (KeyboardInterrupt, SystemExit, InvalidArgumentError):
+                raise
+            except Exception as exc:
+                self.stats["fallbacks"] += len(uniq)
+                warnings.warn(
+                    f"L2D scoring failed ({type(exc).__name__}: {exc}); using the {self.fallback} prior "
+                    f"for {len(uniq)} context(s)",
+                    ScoringFallbackWarning,
+                    stacklevel=2,
+                )
+                prior = self._prior()
+                for c in uniq:
+                    out[todo[c]] = prior
+                return out
+            z = lp - lp.max(axis=1, keepdims=True)
+            p = np.exp(z)
+            p /= p.sum(axis=1, keepdims=True)
+            self.stats["scored"] += len(uniq)
+            for row, c in zip(p, uniq, strict=True):
+                out[todo[c]] = row
+                if self.cache_size:
+                    self._cache[(version, c)] = row
+                    if len(self._cache) > self.cache_size:
+                        self._cache.popitem(last=False)
+            self._last_good = p[-1].copy()
+        return out
+
+    def prefetch(self, contexts: Sequence[str]) -> None:
+        """Score (and cache) the distinct contexts in batches, ahead of step-by-step use."""
+        self.probabilities(list(dict.fromkeys(contexts)))
+
+    def predict(self, contexts: Sequence[str]) -> NDArray[np.float64]:
+        """Predicted disturbances ``ŵ = p @ W``: ``(B, k, n)``, ``ŵ[b, j]`` for ``j`` steps ahead."""
+        p = self.probabilities(contexts)
+        return np.einsum("bs,skn->bkn", p, self.trajectories)
