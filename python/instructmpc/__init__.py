@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from ._core import LqMpc, RolloutResult, __version__, solve_dare
+from ._core import BatteryMpc, BatteryPlan, LqMpc, RolloutResult, __version__, solve_dare
 from .control import perfect_predictions, zero_predictions
 from .errors import (
     ConvergenceError,
@@ -22,6 +22,7 @@ from .errors import (
     NonFiniteError,
     NotPositiveDefiniteError,
     NotStabilizableError,
+    NumericalOverflowError,
     ShapeError,
     SolverError,
 )
@@ -49,6 +50,8 @@ __all__ = [
     "solve_dare",
     "LqMpc",
     "RolloutResult",
+    "BatteryMpc",
+    "BatteryPlan",
     "perfect_predictions",
     "zero_predictions",
     "LanguageToDistribution",
@@ -60,6 +63,7 @@ __all__ = [
     "InvalidHorizonError",
     "InvalidParameterError",
     "NotStabilizableError",
+    "NumericalOverflowError",
     "ConvergenceError",
     "SolverError",
     "InternalError",

@@ -1,6 +1,8 @@
 """Type stubs of the Rust extension ``instructmpc._core``."""
 
-from typing import Optional
+from typing import Optional, final
+
+from typing_extensions import disjoint_base
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -10,6 +12,8 @@ __version__: str
 def solve_dare(A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike) -> NDArray[np.float64]:
     """Stabilizing solution P (n, n) of ``P = A'PA - A'PB (R + B'PB)^{-1} B'PA + Q``."""
 
+@final
+@disjoint_base
 class RolloutResult:
     """One closed-loop episode."""
 
@@ -26,10 +30,13 @@ class RolloutResult:
     def total_cost(self) -> float:
         """Sum of stage costs plus the terminal cost x_T'Px_T."""
 
+@final
+@disjoint_base
 class LqMpc:
     """Closed-form unconstrained LQ MPC with terminal cost P (the DARE solution)."""
 
-    def __init__(self, A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike, horizon: int) -> None: ...
+    def __new__(cls, A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike, horizon: int) -> "LqMpc":
+        """Solves the DARE and precomputes K, F, S, H and the gains G_j for horizon k >= 1."""
     @property
     def horizon(self) -> int: ...
     @property
@@ -67,3 +74,70 @@ class LqMpc:
         """Offline optimum J*: every future disturbance known."""
     def regret_terms(self, w: ArrayLike, w_hat: ArrayLike) -> NDArray[np.float64]:
         """(T,) cost-gap terms psi_t' H psi_t; they sum to rollout cost minus J*."""
+
+class BatteryPlan:
+    """One plan of :class:`BatteryMpc` over its horizon h (see docs/energy.md)."""
+
+    @property
+    def u(self) -> NDArray[np.float64]:
+        """(h,) grid-charging rates in [0, 1] (1 = max_power_kw)."""
+    @property
+    def soc(self) -> NDArray[np.float64]:
+        """(h+1,) planned state of charge x_0..x_h in [0, 1]."""
+    @property
+    def grid_serve(self) -> NDArray[np.float64]:
+        """(h,) load deficit served straight from the grid (SoC units), 0 <= g <= max(0, -w_hat)."""
+    @property
+    def spill(self) -> NDArray[np.float64]:
+        """(h,) spilled surplus (SoC units), >= 0."""
+    @property
+    def cost(self) -> float:
+        """The QP objective sum price (P_max dt u + E_cap g) + lambda e + rho u^2 at this plan."""
+    @property
+    def status(self) -> str:
+        """'solved', 'almost_solved', 'fallback_shifted' or 'fallback_zero'."""
+    @property
+    def solver_status(self) -> str:
+        """Clarabel's own status, e.g. 'Solved' or 'MaxIterations'."""
+    @property
+    def iterations(self) -> int: ...
+    @property
+    def is_fallback(self) -> bool:
+        """True when the solver failed and the safe fallback plan was returned."""
+
+class BatteryMpc:
+    """Constrained battery MPC (DESIGN §5): a QP built once in Clarabel, updated in place per solve."""
+
+    def __init__(
+        self,
+        *,
+        horizon: int,
+        capacity_kwh: float,
+        max_power_kw: float,
+        dt_h: float = 1.0,
+        efficiency: float = 0.95,
+        spill_penalty: float = 0.01,
+        regularization: float = 1e-3,
+        max_iter: int = 200,
+    ) -> None: ...
+    @property
+    def horizon(self) -> int: ...
+    @property
+    def capacity_kwh(self) -> float: ...
+    @property
+    def max_power_kw(self) -> float: ...
+    @property
+    def dt_h(self) -> float: ...
+    @property
+    def efficiency(self) -> float: ...
+    @property
+    def spill_penalty(self) -> float: ...
+    @property
+    def regularization(self) -> float: ...
+    @property
+    def kappa(self) -> float:
+        """P_max dt / E_cap."""
+    def reset(self) -> None:
+        """Forget the previous plan (a failed solve then falls back to u = 0)."""
+    def solve(self, soc: float, w_hat: ArrayLike, prices: ArrayLike) -> BatteryPlan:
+        """Plan at SoC ``soc`` with predictions ``w_hat`` (h,) in SoC units and ``prices`` (h,) per kWh."""

@@ -14,6 +14,7 @@ __all__ = [
     "NotPositiveDefiniteError",
     "InvalidHorizonError",
     "InvalidParameterError",
+    "NumericalOverflowError",
     "NotStabilizableError",
     "ConvergenceError",
     "SolverError",
@@ -59,3 +60,7 @@ class SolverError(MpcError, RuntimeError):
 
 class InternalError(MpcError, RuntimeError):
     """A bug in the Rust core (a caught panic). Please report it."""
+
+
+class NumericalOverflowError(MpcError, ValueError):
+    """A result overflowed to inf/NaN because the inputs are too large in magnitude."""

@@ -26,6 +26,10 @@ pub enum MpcError {
     #[error("{arg}: {msg}")]
     InvalidParameter { arg: String, msg: String },
 
+    /// A result overflowed to inf/NaN because the inputs are too large in magnitude.
+    #[error("{arg}: {msg}")]
+    Overflow { arg: String, msg: String },
+
     /// The DARE has no stabilizing solution (or the one found failed verification).
     #[error("no stabilizing DARE solution: {msg} (relative residual {residual:.3e}, spectral radius of A-BK {spectral_radius:.6})")]
     NotStabilizable { msg: String, residual: f64, spectral_radius: f64 },
@@ -51,6 +55,15 @@ impl MpcError {
     }
     pub(crate) fn param(arg: &str, msg: impl Into<String>) -> Self {
         MpcError::InvalidParameter { arg: arg.to_string(), msg: msg.into() }
+    }
+}
+
+/// Fails with `Overflow` naming `what` if a computed value is not finite.
+pub fn check_result(what: &str, values: &[f64]) -> Result<()> {
+    if values.iter().all(|v| v.is_finite()) {
+        Ok(())
+    } else {
+        Err(MpcError::Overflow { arg: what.to_string(), msg: "overflowed to inf/NaN: the inputs are too large in magnitude".into() })
     }
 }
 

@@ -7,7 +7,7 @@
 
 use nalgebra::DMatrix;
 
-use crate::error::{check_finite, MpcError, Result};
+use crate::error::{check_finite, check_result, MpcError, Result};
 use crate::linalg::{gemv_acc, symmetrize, to_row_major};
 use crate::riccati::solve_dare;
 
@@ -143,6 +143,7 @@ impl LqMpc {
         check_finite("w_hat", w_hat)?;
         let mut u = vec![0.0; self.m];
         self.act_into(x, w_hat, h, &mut u);
+        check_result("act", &u)?;
         Ok(u)
     }
 }

@@ -46,11 +46,20 @@ pub fn validate_lq(a: &DMatrix<f64>, b: &DMatrix<f64>, q: &DMatrix<f64>, r: &DMa
         }
     }
     let rs = symmetrize(r);
+    let qs = symmetrize(q);
+    for (name, mat) in [("Q", &qs), ("R", &rs)] {
+        if !mat.iter().all(|v| v.is_finite()) {
+            return Err(MpcError::Overflow { arg: name.into(), msg: "entries too large in magnitude (overflow)".into() });
+        }
+    }
     if rs.clone().cholesky().is_none() {
         return Err(MpcError::NotPositiveDefinite { arg: "R".into(), msg: "must be positive definite".into() });
     }
-    let qs = symmetrize(q);
-    let min_eig = qs.clone().symmetric_eigenvalues().min();
+    // try_new bounds the iterations: `symmetric_eigenvalues()` may loop forever on bad input.
+    let min_eig = nalgebra::linalg::SymmetricEigen::try_new(qs.clone(), 1e-14, 10_000)
+        .ok_or_else(|| MpcError::NotPositiveDefinite { arg: "Q".into(), msg: "eigenvalue iteration failed".into() })?
+        .eigenvalues
+        .min();
     if min_eig < -1e-10 * qs.amax().max(1.0) {
         return Err(MpcError::NotPositiveDefinite {
             arg: "Q".into(),
@@ -70,6 +79,48 @@ pub fn dare_residual(a: &DMatrix<f64>, b: &DMatrix<f64>, q: &DMatrix<f64>, r: &D
     let res = &apa - p - a.transpose() * p * b * &k + q;
     let scale = (q.norm() + apa.norm() + p.norm()).max(f64::MIN_POSITIVE);
     Some((res.norm() / scale, k))
+}
+
+/// `X = sum_j (M')^j C M^j`, the solution of the Stein equation `X = M'XM + C` for a stable
+/// `M`, by doubling (`X += M'XM`, `M <- M^2`): converges like `rho(M)^(2^j)`.
+fn stein_doubling(m: &DMatrix<f64>, c: &DMatrix<f64>) -> DMatrix<f64> {
+    let mut x = c.clone();
+    let mut mk = m.clone();
+    for _ in 0..64 {
+        let step = mk.transpose() * &x * &mk;
+        let done = step.norm() <= 1e-17 * x.norm().max(f64::MIN_POSITIVE);
+        x += step;
+        if done || !x.iter().all(|v| v.is_finite()) {
+            break;
+        }
+        mk = &mk * &mk;
+    }
+    symmetrize(&x)
+}
+
+/// A few Newton (Kleinman-Hewer) steps in correction form, `P += Delta` with
+/// `Delta - F'Delta F = Res(P)`: doubling alone loses digits on ill-conditioned problems
+/// (cond(P) ~ 1e8), Newton restores them. A step is kept only if it lowers the residual.
+fn newton_refine(a: &DMatrix<f64>, b: &DMatrix<f64>, q: &DMatrix<f64>, r: &DMatrix<f64>, mut p: DMatrix<f64>) -> DMatrix<f64> {
+    let Some((mut res_norm, _)) = dare_residual(a, b, q, r, &p) else { return p };
+    for _ in 0..4 {
+        if !(res_norm > 1e-15) {
+            break;
+        }
+        let s = symmetrize(&(r + b.transpose() * &p * b));
+        let Some(chol) = s.cholesky() else { break };
+        let f = a - b * chol.solve(&(b.transpose() * &p * a));
+        let res = symmetrize(&(q + a.transpose() * &p * &f - &p));
+        let candidate = symmetrize(&(&p + stein_doubling(&f, &res)));
+        match dare_residual(a, b, q, r, &candidate) {
+            Some((cand_norm, _)) if cand_norm < res_norm => {
+                p = candidate;
+                res_norm = cand_norm;
+            }
+            _ => break,
+        }
+    }
+    p
 }
 
 /// Stabilizing solution of the DARE. Fails with `NotStabilizable` when no stabilizing solution
@@ -107,7 +158,7 @@ pub fn solve_dare(a: &DMatrix<f64>, b: &DMatrix<f64>, q: &DMatrix<f64>, r: &DMat
             break;
         }
     }
-    let p = hk;
+    let p = newton_refine(a, b, q, r, hk);
     let (residual, k) = dare_residual(a, b, q, r, &p).ok_or_else(|| not_stab("R + B'PB is not positive definite at the computed P"))?;
     let rho = spectral_radius(&(a - b * &k)).unwrap_or(f64::NAN);
     if !(rho < 1.0) {

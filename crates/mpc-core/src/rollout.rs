@@ -6,7 +6,7 @@
 
 use rayon::prelude::*;
 
-use crate::error::{check_finite, MpcError, Result};
+use crate::error::{check_finite, check_result, MpcError, Result};
 use crate::linalg::{gemv_acc, quad_form};
 use crate::lq_mpc::LqMpc;
 
@@ -52,7 +52,12 @@ impl LqMpc {
     /// Runs the closed loop for `steps` = T steps.
     pub fn rollout(&self, x0: &[f64], w: &[f64], w_hat: &[f64], steps: usize) -> Result<Rollout> {
         self.check_episode(x0, w, Some(w_hat), steps)?;
-        Ok(self.rollout_unchecked(x0, w, w_hat, steps, true).1.expect("record=true"))
+        let r = self.rollout_unchecked(x0, w, w_hat, steps, true).1.expect("record=true");
+        check_result("rollout", &r.states)?;
+        check_result("rollout", &r.inputs)?;
+        check_result("rollout", &r.stage_costs)?;
+        check_result("rollout", &[r.total_cost])?;
+        Ok(r)
     }
 
     /// The episode loop; returns the total cost and, when `record`, the full trajectory.
@@ -122,14 +127,16 @@ impl LqMpc {
                 })
                 .collect()
         };
-        match threads {
-            None => Ok(run()),
-            Some(0) => Err(MpcError::param("threads", "must be >= 1")),
+        let costs = match threads {
+            None => run(),
+            Some(t) if t == 0 || t > 1024 => return Err(MpcError::param("threads", format!("must be between 1 and 1024, got {t}"))),
             Some(t) => {
                 let pool = rayon::ThreadPoolBuilder::new().num_threads(t).build().map_err(|e| MpcError::Internal(format!("thread pool: {e}")))?;
-                Ok(pool.install(run))
+                pool.install(run)
             }
-        }
+        };
+        check_result("rollout_batch", &costs)?;
+        Ok(costs)
     }
 
     /// `v_t = sum_{tau >= t} (F')^{tau - t} P w_tau` for t = 0..T (v_T = 0), (T+1) x n.
@@ -164,7 +171,9 @@ impl LqMpc {
             gemv_acc(&mut x_next, &self.b_rm, &u, 1.0);
             std::mem::swap(&mut x, &mut x_next);
         }
-        Ok(total + quad_form(&self.p_rm, &x))
+        let total = total + quad_form(&self.p_rm, &x);
+        check_result("optimal_cost", &[total])?;
+        Ok(total)
     }
 
     /// Per-step cost-gap terms `psi_t' H psi_t` (T), with
@@ -191,6 +200,7 @@ impl LqMpc {
             }
             out.push(quad_form(&self.h_rm, &psi));
         }
+        check_result("regret_terms", &out)?;
         Ok(out)
     }
 }

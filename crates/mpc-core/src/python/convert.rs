@@ -18,6 +18,7 @@ fn class_name(e: &MpcError) -> &'static str {
         MpcError::NotPositiveDefinite { .. } => "NotPositiveDefiniteError",
         MpcError::InvalidHorizon { .. } => "InvalidHorizonError",
         MpcError::InvalidParameter { .. } => "InvalidParameterError",
+        MpcError::Overflow { .. } => "NumericalOverflowError",
         MpcError::NotStabilizable { .. } => "NotStabilizableError",
         MpcError::NoConvergence { .. } => "ConvergenceError",
         MpcError::Solver { .. } => "SolverError",

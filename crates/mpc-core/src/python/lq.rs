@@ -47,13 +47,14 @@ pub struct PyLqMpc {
     inner: LqMpc,
 }
 
-fn horizon_arg(obj: &Bound<'_, PyAny>) -> PyResult<i64> {
+/// An integer argument; bools, floats and out-of-range values are typed errors.
+fn int_arg(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<i64> {
     if obj.is_instance_of::<pyo3::types::PyBool>() {
-        return Err(to_pyerr(obj.py(), MpcError::InvalidParameter { arg: "horizon".into(), msg: "must be an integer, got bool".into() }));
+        return Err(to_pyerr(obj.py(), MpcError::InvalidParameter { arg: arg.into(), msg: "must be an integer, got bool".into() }));
     }
     obj.extract::<i64>().map_err(|_| {
         let shown = obj.repr().map(|r| r.to_string()).unwrap_or_default();
-        to_pyerr(obj.py(), MpcError::InvalidParameter { arg: "horizon".into(), msg: format!("must be an integer, got {shown}") })
+        to_pyerr(obj.py(), MpcError::InvalidParameter { arg: arg.into(), msg: format!("must be an integer in the 64-bit range, got {shown}") })
     })
 }
 
@@ -79,7 +80,7 @@ impl PyLqMpc {
 impl PyLqMpc {
     #[new]
     fn new(py: Python<'_>, A: &Bound<'_, PyAny>, B: &Bound<'_, PyAny>, Q: &Bound<'_, PyAny>, R: &Bound<'_, PyAny>, horizon: &Bound<'_, PyAny>) -> PyResult<Self> {
-        let horizon = horizon_arg(horizon)?;
+        let horizon = int_arg(horizon, "horizon")?;
         let (a, b, q, r) = (matrix(A, "A")?, matrix(B, "B")?, matrix(Q, "Q")?, matrix(R, "R")?);
         let inner = detached(py, move || LqMpc::new(a, b, q, r, horizon))?;
         Ok(PyLqMpc { inner })
@@ -178,7 +179,17 @@ impl PyLqMpc {
     }
 
     #[pyo3(signature = (x0, w, w_hat, threads=None))]
-    fn rollout_batch<'py>(&self, py: Python<'py>, x0: &Bound<'py, PyAny>, w: &Bound<'py, PyAny>, w_hat: &Bound<'py, PyAny>, threads: Option<usize>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    fn rollout_batch<'py>(&self, py: Python<'py>, x0: &Bound<'py, PyAny>, w: &Bound<'py, PyAny>, w_hat: &Bound<'py, PyAny>, threads: Option<&Bound<'py, PyAny>>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+        let threads = match threads {
+            None => None,
+            Some(t) => {
+                let t = int_arg(t, "threads")?;
+                if !(1..=1024).contains(&t) {
+                    return Err(to_pyerr(py, MpcError::InvalidParameter { arg: "threads".into(), msg: format!("must be between 1 and 1024, got {t}") }));
+                }
+                Some(t as usize)
+            }
+        };
         let (n, k) = (self.n(), self.inner.horizon());
         let x0 = Input::new(x0, "x0", 2)?;
         x0.expect(py, "x0", &[(None, "episodes E"), (Some(n), "state dimension n")])?;

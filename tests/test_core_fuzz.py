@@ -1,0 +1,110 @@
+"""Fuzzing every binding of the control core with random shapes and values: only the
+package's typed exceptions may come out, never a crash, a panic or another exception type."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+import instructmpc as im
+
+floats = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True, width=64),
+    st.floats(-3, 3),
+    st.sampled_from([0.0, 1.0, -1.0, 1e300, -1e-300]),
+)
+dims = st.integers(0, 5)
+
+
+def arrays(max_dims: int = 4) -> st.SearchStrategy[Any]:
+    arr = hnp.arrays(
+        dtype=st.sampled_from([np.float64, np.float32, np.int64, np.bool_]),
+        shape=hnp.array_shapes(min_dims=0, max_dims=max_dims, min_side=0, max_side=5),
+        elements=None,
+    ).map(lambda a: a if a.dtype != np.float64 else a)
+    f64 = hnp.arrays(np.float64, hnp.array_shapes(min_dims=0, max_dims=max_dims, min_side=0, max_side=5), elements=floats)
+    odd = st.sampled_from([None, "abc", [[1, 2], [3]], np.array([1j]), object(), 3, 2.5])
+    return st.one_of(f64, f64, arr, odd)
+
+
+def square(n: int) -> st.SearchStrategy[np.ndarray]:
+    return hnp.arrays(np.float64, (n, n), elements=floats)
+
+
+def call(f, *args, **kw) -> None:
+    try:
+        f(*args, **kw)
+    except im.MpcError as e:
+        assert str(e), "typed errors carry a message"
+    except TypeError:
+        # Wrong Python types for non-array parameters (e.g. a str for threads) stay TypeErrors.
+        pass
+
+
+@given(arrays(3), arrays(3), arrays(3), arrays(3))
+def test_fuzz_solve_dare_any_input(A, B, Q, R) -> None:
+    call(im.solve_dare, A, B, Q, R)
+
+
+@given(st.integers(1, 5).flatmap(lambda n: st.tuples(square(n), hnp.arrays(np.float64, (n, 2), elements=floats), square(n), square(2))))
+def test_fuzz_solve_dare_well_shaped(mats) -> None:
+    call(im.solve_dare, *mats)
+
+
+@given(st.one_of(st.integers(-3, 12), st.floats(), st.none(), st.booleans(), st.integers(2**62, 2**70)))
+def test_fuzz_horizon(horizon) -> None:
+    A, B = np.eye(2), np.eye(2)
+    call(im.LqMpc, A, B, np.eye(2), np.eye(2), horizon)
+
+
+MPC = im.LqMpc(
+    np.array([[1, 0, 0.2, 0], [0, 1, 0, 0.2], [0, 0, 1, 0], [0, 0, 0, 1.0]]),
+    np.array([[0, 0], [0, 0], [0.2, 0], [0, 0.2]]),
+    np.diag([1.0, 1, 0, 0]),
+    0.01 * np.eye(2),
+    horizon=3,
+)
+
+
+def episode(e: int | None = None) -> st.SearchStrategy[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Mostly well-shaped (sometimes off by one) episodes with arbitrary values."""
+
+    def build(T: int, dx: int, dk: int, dn: int):
+        lead = () if e is None else (e,)
+        return st.tuples(
+            hnp.arrays(np.float64, lead + (4 + dx,), elements=floats),
+            hnp.arrays(np.float64, lead + (T, 4), elements=floats),
+            hnp.arrays(np.float64, lead + (T, 3 + dk, 4 + dn), elements=floats),
+        )
+
+    off = st.sampled_from([0, 0, 0, 0, 1, -1])
+    return st.tuples(st.integers(0, 6), off, off, off).flatmap(lambda a: build(*a))
+
+
+@given(episode())
+def test_fuzz_rollout(ep) -> None:
+    x0, w, w_hat = ep
+    call(MPC.rollout, x0, w, w_hat)
+    call(MPC.optimal_cost, x0, w)
+    call(MPC.regret_terms, w, w_hat)
+
+
+@given(episode(e=2), st.one_of(st.none(), st.integers(-2, 4), st.just("two")))
+def test_fuzz_rollout_batch(ep, threads) -> None:
+    x0, w, w_hat = ep
+    call(MPC.rollout_batch, x0, w, w_hat, threads=threads)
+
+
+@given(arrays(2), st.one_of(st.none(), arrays(3)))
+def test_fuzz_act(x, w_hat) -> None:
+    call(MPC.act, x, w_hat)
+
+
+@given(arrays(), arrays(), arrays())
+def test_fuzz_rollout_any_input(x0, w, w_hat) -> None:
+    call(MPC.rollout, x0, w, w_hat)
+    call(MPC.rollout_batch, x0, w, w_hat)
