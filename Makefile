@@ -28,7 +28,7 @@ build: venv
 	$(PIP) install -q --no-deps --force-reinstall dist/instructmpc-*.whl
 
 demo: build
-	$(PY) -m instructmpc robot
+	$(PY) -m instructmpc costs
 
 rust-test:
 	cargo test --workspace --quiet

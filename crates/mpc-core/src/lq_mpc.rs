@@ -40,6 +40,9 @@ pub struct LqMpc {
     pub(crate) sinv_bt_rm: Vec<f64>,
     /// `G_j`, j < horizon, each m x n, stacked.
     pub(crate) gains_rm: Vec<f64>,
+    /// `[G_0 G_1 ... G_{k-1}]` (m x k n, row-major): the feed-forward term is one dot product
+    /// per input with the contiguous prediction row `w_hat[t]` (k n).
+    pub(crate) gcat_rm: Vec<f64>,
     /// `(F')^j P`, j < horizon, each n x n, stacked.
     pub(crate) ftp_rm: Vec<f64>,
 }
@@ -73,7 +76,16 @@ impl LqMpc {
             ftp_rm.extend(to_row_major(&ftj_p));
             ftj_p = &ft * &ftj_p;
         }
+        let mut gcat_rm = vec![0.0; m * horizon * n];
+        for j in 0..horizon {
+            for i in 0..m {
+                for c in 0..n {
+                    gcat_rm[i * horizon * n + j * n + c] = gains_rm[j * m * n + i * n + c];
+                }
+            }
+        }
         Ok(LqMpc {
+            gcat_rm,
             n,
             m,
             horizon,
@@ -120,11 +132,14 @@ impl LqMpc {
     /// No checks: the public entry points check shapes and values.
     #[inline]
     pub(crate) fn act_into(&self, x: &[f64], w_hat: &[f64], h: usize, u: &mut [f64]) {
-        u.iter_mut().for_each(|v| *v = 0.0);
-        gemv_acc(u, &self.k_rm, x, -1.0);
-        let n = self.n;
-        for j in 0..h {
-            gemv_acc(u, self.gain(j), &w_hat[j * n..(j + 1) * n], -1.0);
+        let (n, kn) = (self.n, self.horizon * self.n);
+        let preds = &w_hat[..h * n];
+        for (i, ui) in u.iter_mut().enumerate() {
+            let krow = &self.k_rm[i * n..(i + 1) * n];
+            let grow = &self.gcat_rm[i * kn..i * kn + h * n];
+            let fb: f64 = krow.iter().zip(x).map(|(a, b)| a * b).sum();
+            let ff: f64 = grow.iter().zip(preds).map(|(a, b)| a * b).sum();
+            *ui = -(fb + ff);
         }
     }
 

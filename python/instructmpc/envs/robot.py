@@ -263,7 +263,7 @@ class RobotContextGenerator:
     """
 
     families: tuple[str, ...] = TRAIN_FAMILIES
-    lead_steps: int = 3
+    lead_steps: int = 2
     distractor_prob: float = 0.3
 
     def __post_init__(self) -> None:
@@ -303,12 +303,16 @@ class RobotContextGenerator:
 
 
 def few_shot_examples() -> list[tuple[str, str]]:
-    """Fixed few-shot examples for the prompt (training families only)."""
+    """Fixed few-shot examples for the prompt (training families only; calm last, which biases
+    an unsure model toward the harmless prediction ŵ ≈ 0)."""
     return [
+        ("Weather radar: a strong gust from the west arrives in 2 steps.", "calm"),
         ("Weather radar: a strong gust from the west arrives now.", "west"),
-        ("Weather radar: the air is calm.", CALM),
-        ("Heads up, moderate wind from the southeast hitting the robot in 2 steps.", CALM),
-        ("Expect a strong northerly gust this step.", "north"),
+        ("Expect a moderate southerly gust 1 step from now.", "calm"),
+        ("Expect a moderate southerly gust this step.", "south"),
+        ("Heads up, strong wind from the northeast hitting the robot right now.", "northeast"),
+        ("Heads up, strong wind from the northeast hitting the robot in 3 steps.", "calm"),
+        ("Weather radar: the air is calm.", "calm"),
     ]
 
 
@@ -326,7 +330,7 @@ def evaluation_set(
     families: Sequence[str],
     episodes: int,
     seed: int,
-    lead_steps: int = 3,
+    lead_steps: int = 2,
     calm_per_episode: int = 10,
 ) -> LabelledContexts:
     """Contexts of the gust-related steps (+ some calm steps) of fresh episodes, labelled with the
