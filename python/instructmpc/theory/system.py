@@ -126,7 +126,8 @@ class TheorySystem:
 
     def _mt_h(self, vecs: NDArray[np.float64]) -> NDArray[np.float64]:
         """``[M_j' H vecs_t]_j`` for every t: vecs (T, n) -> (T, k, n)."""
-        return np.einsum("jba,bc,tc->tja", self.M, self.H, vecs)
+        hv = np.asarray(vecs, dtype=np.float64) @ self.H.T  # (T, n): H v_t
+        return np.einsum("jba,tb->tja", self.M, hv, optimize=True)
 
     # ------------------------------------------------------------------ losses
     def loss_grad(self, loss: str, w_window: ArrayLike, phi: ArrayLike, theta: ArrayLike) -> tuple[float, NDArray[np.float64]]:
