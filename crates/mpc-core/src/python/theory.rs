@@ -22,8 +22,36 @@ fn arrd<'py>(py: Python<'py>, v: Vec<f64>, shape: &[usize]) -> Bound<'py, PyArra
     ArrayD::from_shape_vec(IxDyn(shape), v).expect("buffer length matches shape").into_pyarray(py)
 }
 
-fn loss_kind(py: Python<'_>, name: &str) -> PyResult<LossKind> {
-    LossKind::parse(name).map_err(|e| to_pyerr(py, e))
+fn loss_kind(py: Python<'_>, name: &Bound<'_, PyAny>) -> PyResult<LossKind> {
+    let name: String = name.extract().map_err(|_| to_pyerr(py, MpcError::param("loss", "must be a str: 'tailored', 'mse' or 'mae'")))?;
+    LossKind::parse(&name).map_err(|e| to_pyerr(py, e))
+}
+
+/// A real scalar argument; bools and non-numbers are typed errors naming the argument.
+fn float_arg(py: Python<'_>, obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<f64> {
+    if obj.is_instance_of::<pyo3::types::PyBool>() {
+        return Err(to_pyerr(py, MpcError::param(arg, "must be a real number, got bool")));
+    }
+    obj.extract::<f64>().map_err(|_| {
+        let shown = obj.repr().map(|r| r.to_string()).unwrap_or_default();
+        to_pyerr(py, MpcError::param(arg, format!("must be a real number, got {shown}")))
+    })
+}
+
+/// `threads`: None or an integer in 1..=1024.
+fn threads_arg(py: Python<'_>, obj: Option<&Bound<'_, PyAny>>) -> PyResult<Option<usize>> {
+    let Some(obj) = obj else { return Ok(None) };
+    if obj.is_none() {
+        return Ok(None);
+    }
+    if obj.is_instance_of::<pyo3::types::PyBool>() {
+        return Err(to_pyerr(py, MpcError::param("threads", "must be an integer, got bool")));
+    }
+    match obj.extract::<i64>() {
+        Ok(t) if (1..=1024).contains(&t) => Ok(Some(t as usize)),
+        Ok(t) => Err(to_pyerr(py, MpcError::param("threads", format!("must be between 1 and 1024, got {t}")))),
+        Err(_) => Err(to_pyerr(py, MpcError::param("threads", "must be an integer or None"))),
+    }
 }
 
 /// Closed-form LQ MPC with the theory-mode kernels (Theorem 1 / Corollary 1).
@@ -67,7 +95,7 @@ impl TheoryCore {
 
     /// `(L(θ), ∇_θ L(θ))` of one window: `loss` in {"tailored", "mse", "mae"}, `w_window`
     /// (h, n) with 1 ≤ h ≤ k, `phi` (p,), `theta` (p, k, n). The gradient has shape (p, k, n).
-    fn loss_grad<'py>(&self, py: Python<'py>, loss: &str, w_window: &Bound<'py, PyAny>, phi: &Bound<'py, PyAny>, theta: &Bound<'py, PyAny>) -> PyResult<(f64, Bound<'py, PyArrayDyn<f64>>)> {
+    fn loss_grad<'py>(&self, py: Python<'py>, loss: &Bound<'py, PyAny>, w_window: &Bound<'py, PyAny>, phi: &Bound<'py, PyAny>, theta: &Bound<'py, PyAny>) -> PyResult<(f64, Bound<'py, PyArrayDyn<f64>>)> {
         let (n, k) = (self.inner.n(), self.inner.horizon());
         let kind = loss_kind(py, loss)?;
         let ww = Input::new(w_window, "w_window", 2)?;
@@ -88,9 +116,12 @@ impl TheoryCore {
     /// `grad_norms` (E, T), `theta_final` (E, p, k, n).
     #[pyo3(signature = (loss, w, phi, theta0, radius, grad_bound, threads=None))]
     #[allow(clippy::too_many_arguments)]
-    fn online_batch<'py>(&self, py: Python<'py>, loss: &str, w: &Bound<'py, PyAny>, phi: &Bound<'py, PyAny>, theta0: &Bound<'py, PyAny>, radius: f64, grad_bound: f64, threads: Option<usize>) -> PyResult<Bound<'py, PyDict>> {
+    fn online_batch<'py>(&self, py: Python<'py>, loss: &Bound<'py, PyAny>, w: &Bound<'py, PyAny>, phi: &Bound<'py, PyAny>, theta0: &Bound<'py, PyAny>, radius: &Bound<'py, PyAny>, grad_bound: &Bound<'py, PyAny>, threads: Option<&Bound<'py, PyAny>>) -> PyResult<Bound<'py, PyDict>> {
         let (n, k) = (self.inner.n(), self.inner.horizon());
         let kind = loss_kind(py, loss)?;
+        let radius = float_arg(py, radius, "radius")?;
+        let grad_bound = float_arg(py, grad_bound, "grad_bound")?;
+        let threads = threads_arg(py, threads)?;
         let w = Input::new(w, "w", 3)?;
         w.expect(py, "w", &[(None, "episodes E"), (None, "T"), (Some(n), "state dimension n")])?;
         let (episodes, steps) = (w.shape[0], w.shape[1]);
