@@ -75,6 +75,7 @@ class LqMpc:
     def regret_terms(self, w: ArrayLike, w_hat: ArrayLike) -> NDArray[np.float64]:
         """(T,) cost-gap terms psi_t' H psi_t; they sum to rollout cost minus J*."""
 
+@final
 class BatteryPlan:
     """One plan of :class:`BatteryMpc` over its horizon h (see docs/energy.md)."""
 
@@ -105,21 +106,27 @@ class BatteryPlan:
     def is_fallback(self) -> bool:
         """True when the solver failed and the safe fallback plan was returned."""
 
+@final
 class BatteryMpc:
-    """Constrained battery MPC (DESIGN §5): a QP built once in Clarabel, updated in place per solve."""
+    """Constrained battery MPC (DESIGN §5): a QP built once in Clarabel, updated in place per solve.
 
-    def __init__(
-        self,
+    Units: capacity_kwh (kWh), max_power_kw (kW), dt_h (h), efficiency (-), spill_penalty
+    (currency per unit of SoC spilled), regularization (currency, weight of u^2).
+    """
+
+    def __new__(
+        cls,
         *,
         horizon: int,
         capacity_kwh: float,
         max_power_kw: float,
-        dt_h: float = 1.0,
-        efficiency: float = 0.95,
-        spill_penalty: float = 0.01,
-        regularization: float = 1e-3,
-        max_iter: int = 200,
-    ) -> None: ...
+        dt_h: Optional[float] = None,
+        efficiency: Optional[float] = None,
+        spill_penalty: Optional[float] = None,
+        regularization: Optional[float] = None,
+        max_iter: Optional[int] = None,
+    ) -> "BatteryMpc":
+        """Defaults (None): dt_h 1.0, efficiency 0.95, spill_penalty 0.01, regularization 1e-3, max_iter 200."""
     @property
     def horizon(self) -> int: ...
     @property
@@ -141,3 +148,41 @@ class BatteryMpc:
         """Forget the previous plan (a failed solve then falls back to u = 0)."""
     def solve(self, soc: float, w_hat: ArrayLike, prices: ArrayLike) -> BatteryPlan:
         """Plan at SoC ``soc`` with predictions ``w_hat`` (h,) in SoC units and ``prices`` (h,) per kWh."""
+
+# ---------------------------------------------------------------------------- theory mode
+@final
+class TheoryCore:
+    """Closed-form LQ MPC with the theory-mode kernels (Theorem 1 / Corollary 1).
+
+    Built from the same (A, B, Q, R, horizon) as :class:`LqMpc`. The affine L2D is
+    ``ŵ_{t+j|t} = Σ_i φ_{t,i} θ[i, j, :]`` with θ of shape (p, k, n).
+    """
+
+    def __new__(cls, A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike, horizon: int) -> "TheoryCore":
+        """Solves the DARE and precomputes (F')^j P, j < k."""
+    @property
+    def horizon(self) -> int: ...
+    @property
+    def state_dim(self) -> int: ...
+    def disturbance_sums(self, w: ArrayLike) -> NDArray[np.float64]:
+        """(T+1, n) ``v_t = Σ_{τ≥t} (F')^{τ−t} P w_τ`` for w (T, n); ``v_T = 0``."""
+    def loss_grad(self, loss: str, w_window: ArrayLike, phi: ArrayLike, theta: ArrayLike) -> tuple[float, NDArray[np.float64]]:
+        """``(L(θ), ∇_θ L(θ))`` of one window: loss 'tailored' | 'mse' | 'mae', w_window (h, n)
+        with 1 <= h <= k, phi (p,), theta (p, k, n); the gradient has shape (p, k, n)."""
+    def online_batch(
+        self,
+        loss: str,
+        w: ArrayLike,
+        phi: ArrayLike,
+        theta0: ArrayLike,
+        radius: float,
+        grad_bound: float,
+        threads: Optional[int] = None,
+    ) -> dict[str, NDArray[np.float64]]:
+        """Delayed projected OGD ``θ_{t+1} = Π(θ_t − η_t ∇L_{t−k+1}(θ_{t−k+1}))``,
+        ``η_t = D/(G√(2(2k−1)(t+1)))``, D = 2 radius, G = grad_bound, on E episodes:
+        w (E, T, n), phi (E, T, p), theta0 (p, k, n). Keys: 'w_hat' (E, T, k, n),
+        'losses' (E, T), 'grad_norms' (E, T), 'theta_final' (E, p, k, n)."""
+    def tailored_loss_discrepancy(self, w: ArrayLike, phi_norms: ArrayLike) -> NDArray[np.float64]:
+        """(T,) exact ``LD_t = ‖∇L_t − ∇ψ_t'Hψ_t‖`` of the tailored loss (θ-independent) for
+        w (T, n) and phi_norms (T,) = ‖φ_t‖."""

@@ -153,17 +153,20 @@ pub struct BatteryMpc {
 }
 
 fn settings(max_iter: u32) -> DefaultSettings<f64> {
+    // Presolve off so the constraint rows never change and `update_q` / `update_b` apply.
+    // Tolerances 1e-10 (Clarabel's default 1e-8 leaves ~2e-6 relative objective error on
+    // optima near 0; 1e-10 costs one more iteration and gives ~2e-8). Iterative refinement is
+    // off: on this small, well-scaled KKT system it does not change the iterates' accuracy at
+    // these tolerances (measured) and it costs a third of the solve time.
     DefaultSettingsBuilder::default()
         .verbose(false)
         .presolve_enable(false)
         .input_sparse_dropzeros(false)
         .max_iter(max_iter)
-        .iterative_refinement_enable(std::env::var("BT_IR").map(|v| v=="1").unwrap_or(true))
-        .iterative_refinement_max_iter(std::env::var("BT_IRMAX").ok().and_then(|v| v.parse().ok()).unwrap_or(10))
-        .iterative_refinement_reltol(std::env::var("BT_IRTOL").ok().and_then(|v| v.parse().ok()).unwrap_or(1e-13))
-        .tol_gap_abs(std::env::var("BT_TOL").ok().and_then(|v| v.parse().ok()).unwrap_or(1e-8))
-        .tol_gap_rel(std::env::var("BT_TOL").ok().and_then(|v| v.parse().ok()).unwrap_or(1e-8))
-        .tol_feas(std::env::var("BT_TOL").ok().and_then(|v| v.parse().ok()).unwrap_or(1e-8))
+        .tol_gap_abs(1e-10)
+        .tol_gap_rel(1e-10)
+        .tol_feas(1e-10)
+        .iterative_refinement_enable(false)
         .build()
         .expect("static Clarabel settings are valid")
 }
@@ -473,26 +476,5 @@ mod tests {
         assert!(matches!(mpc.solve(1.5, &[0.0; 3], &[1.0; 3]), Err(MpcError::InvalidParameter { .. })));
         assert!(matches!(mpc.solve(0.5, &[0.0; 2], &[1.0; 3]), Err(MpcError::Shape { .. })));
         assert!(matches!(mpc.solve(0.5, &[0.0; 3], &[1.0, f64::NAN, 1.0]), Err(MpcError::NonFinite { .. })));
-    }
-}
-#[cfg(test)]
-mod timing_tmp {
-    use super::*;
-    #[test]
-    #[ignore]
-    fn timing() {
-        let prm = BatteryParams::new(24, 13.5, 5.0, 1.0, 0.95, 0.01, 1e-3).unwrap();
-        let mut mpc = BatteryMpc::new(prm).unwrap();
-        let mut seed = 1u64;
-        let mut lcg = || { seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407); ((seed >> 11) as f64) / ((1u64 << 53) as f64) };
-        let inst: Vec<(f64, Vec<f64>, Vec<f64>)> = (0..200).map(|_| (lcg(), (0..24).map(|_| 0.3*(lcg()-0.6)).collect(), (0..24).map(|_| 0.2+lcg()).collect())).collect();
-        let cpu = || std::fs::read_to_string("/proc/thread-self/schedstat").unwrap().split_whitespace().next().unwrap().parse::<f64>().unwrap() * 1e-9;
-        let t = std::time::Instant::now();
-        let c0 = cpu();
-        let mut it = 0;
-        for _ in 0..5 { for (s, w, c) in &inst { let p = mpc.solve(*s, w, c).unwrap(); it += p.iterations; } }
-        let el = t.elapsed().as_secs_f64() / 1000.0;
-        let ce = (cpu() - c0) / 1000.0;
-        println!("per solve wall {:.1} us cpu {:.1} us, mean iters {:.1}", el * 1e6, ce * 1e6, it as f64 / 1000.0);
     }
 }
