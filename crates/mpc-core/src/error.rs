@@ -60,17 +60,27 @@ impl MpcError {
 
 /// Fails with `Overflow` naming `what` if a computed value is not finite.
 pub fn check_result(what: &str, values: &[f64]) -> Result<()> {
-    if values.iter().all(|v| v.is_finite()) {
+    if values.iter().fold(true, |ok, v| ok & v.is_finite()) {
         Ok(())
     } else {
         Err(MpcError::Overflow { arg: what.to_string(), msg: "overflowed to inf/NaN: the inputs are too large in magnitude".into() })
     }
 }
 
+/// As [`check_finite`] for a slice that starts at flat index `offset` of the argument `arg`.
+pub fn check_finite_at(arg: &str, values: &[f64], offset: usize) -> Result<()> {
+    check_finite(arg, values).map_err(|err| match err {
+        MpcError::NonFinite { arg, index } => MpcError::NonFinite { arg, index: index + offset },
+        other => other,
+    })
+}
+
 /// Fails with `NonFinite` naming `arg` if any value is NaN or infinite.
 pub fn check_finite(arg: &str, values: &[f64]) -> Result<()> {
-    match values.iter().position(|v| !v.is_finite()) {
-        Some(index) => Err(MpcError::NonFinite { arg: arg.to_string(), index }),
-        None => Ok(()),
+    // Branch-free scan first (vectorises); the index is looked up only on failure.
+    if values.iter().fold(true, |ok, v| ok & v.is_finite()) {
+        return Ok(());
     }
+    let index = values.iter().position(|v| !v.is_finite()).unwrap_or(0);
+    Err(MpcError::NonFinite { arg: arg.to_string(), index })
 }

@@ -3,11 +3,13 @@
 //!
 //! - [`riccati`]: the discrete algebraic Riccati equation (structured doubling, verified).
 //! - [`lq_mpc`]: closed-form LQ MPC with terminal cost P and precomputed feed-forward gains.
-//! - [`rollout`]: closed-loop episodes, parallel batches, offline optimum, cost-gap terms.
+//! - [`rollout`]: closed-loop episodes, parallel batches, offline optimum, cost-gap terms
+//!   (small n, m go through the compile-time specialised kernel of `fixed_kernel`).
 //! - [`battery`]: the constrained battery MPC (a QP solved with Clarabel).
 
 pub mod battery;
 pub mod error;
+mod fixed_kernel;
 pub mod linalg;
 pub mod lq_mpc;
 pub mod riccati;

@@ -36,17 +36,34 @@ pub fn symmetrize(m: &DMatrix<f64>) -> DMatrix<f64> {
     (m + m.transpose()) * 0.5
 }
 
+/// Dot product with four independent partial sums: the hot loops are short dot products
+/// whose cost is the latency of one long chain of dependent adds, not the multiplies.
+#[inline]
+pub fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let len = a.len().min(b.len());
+    let (a, b) = (&a[..len], &b[..len]);
+    let mut acc = [0.0f64; 4];
+    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        acc[0] += x[0] * y[0];
+        acc[1] += x[1] * y[1];
+        acc[2] += x[2] * y[2];
+        acc[3] += x[3] * y[3];
+    }
+    let mut tail = 0.0;
+    for (x, y) in ra.iter().zip(rb) {
+        tail += x * y;
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
+}
+
 /// `y += alpha * M x` with `M` row-major `rows x x.len()`.
 #[inline]
 pub fn gemv_acc(y: &mut [f64], m: &[f64], x: &[f64], alpha: f64) {
     let cols = x.len();
-    for (i, yi) in y.iter_mut().enumerate() {
-        let row = &m[i * cols..(i + 1) * cols];
-        let mut acc = 0.0;
-        for (a, b) in row.iter().zip(x) {
-            acc += a * b;
-        }
-        *yi += alpha * acc;
+    for (yi, row) in y.iter_mut().zip(m.chunks_exact(cols.max(1))) {
+        *yi += alpha * dot(row, x);
     }
 }
 
@@ -55,13 +72,8 @@ pub fn gemv_acc(y: &mut [f64], m: &[f64], x: &[f64], alpha: f64) {
 pub fn quad_form(m: &[f64], x: &[f64]) -> f64 {
     let n = x.len();
     let mut total = 0.0;
-    for i in 0..n {
-        let row = &m[i * n..(i + 1) * n];
-        let mut acc = 0.0;
-        for (a, b) in row.iter().zip(x) {
-            acc += a * b;
-        }
-        total += x[i] * acc;
+    for (xi, row) in x.iter().zip(m.chunks_exact(n.max(1))) {
+        total += xi * dot(row, x);
     }
     total
 }

@@ -8,7 +8,7 @@
 use nalgebra::DMatrix;
 
 use crate::error::{check_finite, check_result, MpcError, Result};
-use crate::linalg::{gemv_acc, symmetrize, to_row_major};
+use crate::linalg::{dot, symmetrize, to_row_major};
 use crate::riccati::solve_dare;
 
 /// A linear-quadratic MPC controller for `x+ = A x + B u + w`, cost `x'Qx + u'Ru`.
@@ -137,9 +137,7 @@ impl LqMpc {
         for (i, ui) in u.iter_mut().enumerate() {
             let krow = &self.k_rm[i * n..(i + 1) * n];
             let grow = &self.gcat_rm[i * kn..i * kn + h * n];
-            let fb: f64 = krow.iter().zip(x).map(|(a, b)| a * b).sum();
-            let ff: f64 = grow.iter().zip(preds).map(|(a, b)| a * b).sum();
-            *ui = -(fb + ff);
+            *ui = -(dot(krow, x) + dot(grow, preds));
         }
     }
 

@@ -6,8 +6,9 @@
 
 use rayon::prelude::*;
 
-use crate::error::{check_finite, check_result, MpcError, Result};
+use crate::error::{check_finite, check_finite_at, check_result, MpcError, Result};
 use crate::linalg::{gemv_acc, quad_form};
+use crate::fixed_kernel::fixed_episode;
 use crate::lq_mpc::LqMpc;
 
 /// One closed-loop episode.
@@ -62,6 +63,14 @@ impl LqMpc {
 
     /// The episode loop; returns the total cost and, when `record`, the full trajectory.
     fn rollout_unchecked(&self, x0: &[f64], w: &[f64], w_hat: &[f64], steps: usize, record: bool) -> (f64, Option<Rollout>) {
+        if let Some(out) = fixed_episode(self, x0, w, w_hat, steps, record) {
+            return out;
+        }
+        self.rollout_generic(x0, w, w_hat, steps, record)
+    }
+
+    /// The episode loop for any (n, m).
+    pub(crate) fn rollout_generic(&self, x0: &[f64], w: &[f64], w_hat: &[f64], steps: usize, record: bool) -> (f64, Option<Rollout>) {
         let (n, m, k) = (self.n, self.m, self.horizon);
         let mut x = x0.to_vec();
         let mut x_next = vec![0.0; n];
@@ -113,17 +122,19 @@ impl LqMpc {
         if w_hat.len() != episodes * steps * k * n {
             return Err(MpcError::shape("w_hat", format!("expected {episodes}x{steps}x{k}x{n} values, got {}", w_hat.len())));
         }
-        check_finite("x0", x0)?;
-        check_finite("w", w)?;
-        check_finite("w_hat", w_hat)?;
-        let run = || -> Vec<f64> {
+        // Each episode checks its own slices inside the parallel map: a serial scan of a large
+        // batch (w_hat is E*T*k*n values) would cap the speed-up of the threads.
+        let run = || -> Result<Vec<f64>> {
             (0..episodes)
                 .into_par_iter()
                 .map(|e| {
                     let xe = &x0[e * n..(e + 1) * n];
                     let we = &w[e * steps * n..(e + 1) * steps * n];
                     let whe = &w_hat[e * steps * k * n..(e + 1) * steps * k * n];
-                    self.rollout_unchecked(xe, we, whe, steps, false).0
+                    check_finite_at("x0", xe, e * n)?;
+                    check_finite_at("w", we, e * steps * n)?;
+                    check_finite_at("w_hat", whe, e * steps * k * n)?;
+                    Ok(self.rollout_unchecked(xe, we, whe, steps, false).0)
                 })
                 .collect()
         };
@@ -134,7 +145,7 @@ impl LqMpc {
                 let pool = rayon::ThreadPoolBuilder::new().num_threads(t).build().map_err(|e| MpcError::Internal(format!("thread pool: {e}")))?;
                 pool.install(run)
             }
-        };
+        }?;
         check_result("rollout_batch", &costs)?;
         Ok(costs)
     }
