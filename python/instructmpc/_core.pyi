@@ -186,3 +186,41 @@ class TheoryCore:
     def tailored_loss_discrepancy(self, w: ArrayLike, phi_norms: ArrayLike) -> NDArray[np.float64]:
         """(T,) exact ``LD_t = ‖∇L_t − ∇ψ_t'Hψ_t‖`` of the tailored loss (θ-independent) for
         w (T, n) and phi_norms (T,) = ‖φ_t‖."""
+
+# ---------------------------------------------------------------------------- theory mode
+@final
+class TheoryCore:
+    """Closed-form LQ MPC with the theory-mode kernels (Theorem 1 / Corollary 1).
+
+    Built from the same (A, B, Q, R, horizon) as :class:`LqMpc`. The affine L2D is
+    ``ŵ_{t+j|t} = Σ_i φ_{t,i} θ[i, j, :]`` with θ of shape (p, k, n).
+    """
+
+    def __new__(cls, A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike, horizon: int) -> "TheoryCore":
+        """Solves the DARE and precomputes (F')^j P, j < k."""
+    @property
+    def horizon(self) -> int: ...
+    @property
+    def state_dim(self) -> int: ...
+    def disturbance_sums(self, w: ArrayLike) -> NDArray[np.float64]:
+        """(T+1, n) ``v_t = Σ_{τ≥t} (F')^{τ−t} P w_τ`` for w (T, n); ``v_T = 0``."""
+    def loss_grad(self, loss: str, w_window: ArrayLike, phi: ArrayLike, theta: ArrayLike) -> tuple[float, NDArray[np.float64]]:
+        """``(L(θ), ∇_θ L(θ))`` of one window: loss 'tailored' | 'mse' | 'mae', w_window (h, n)
+        with 1 <= h <= k, phi (p,), theta (p, k, n); the gradient has shape (p, k, n)."""
+    def online_batch(
+        self,
+        loss: str,
+        w: ArrayLike,
+        phi: ArrayLike,
+        theta0: ArrayLike,
+        radius: float,
+        grad_bound: float,
+        threads: Optional[int] = None,
+    ) -> dict[str, NDArray[np.float64]]:
+        """Delayed projected OGD ``θ_{t+1} = Π(θ_t − η_t ∇L_{t−k+1}(θ_{t−k+1}))``,
+        ``η_t = D/(G√(2(2k−1)(t+1)))``, D = 2 radius, G = grad_bound, on E episodes:
+        w (E, T, n), phi (E, T, p), theta0 (p, k, n). Keys: 'w_hat' (E, T, k, n),
+        'losses' (E, T), 'grad_norms' (E, T), 'theta_final' (E, p, k, n)."""
+    def tailored_loss_discrepancy(self, w: ArrayLike, phi_norms: ArrayLike) -> NDArray[np.float64]:
+        """(T,) exact ``LD_t = ‖∇L_t − ∇ψ_t'Hψ_t‖`` of the tailored loss (θ-independent) for
+        w (T, n) and phi_norms (T,) = ‖φ_t‖."""
