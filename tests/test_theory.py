@@ -238,9 +238,9 @@ def test_bad_inputs_raise_typed_errors(robot_lq: tuple[np.ndarray, ...]) -> None
     th0 = np.zeros((2, 3, 4))
     cases = [
         (lambda: core.online_batch("huber", w, phi, th0, 1.0, 1.0), InvalidParameterError, "loss"),
-        (lambda: core.online_batch(3, w, phi, th0, 1.0, 1.0), InvalidParameterError, "loss"),
+        (lambda: core.online_batch(3, w, phi, th0, 1.0, 1.0), InvalidParameterError, "loss"),  # type: ignore[arg-type]
         (lambda: core.online_batch("mse", w, phi, th0, -1.0, 1.0), InvalidParameterError, "radius"),
-        (lambda: core.online_batch("mse", w, phi, th0, "big", 1.0), InvalidParameterError, "radius"),
+        (lambda: core.online_batch("mse", w, phi, th0, "big", 1.0), InvalidParameterError, "radius"),  # type: ignore[arg-type]
         (lambda: core.online_batch("mse", w, phi, th0, 1.0, 0.0), InvalidParameterError, "grad_bound"),
         (lambda: core.online_batch("mse", w, phi, th0, 1.0, float("nan")), InvalidParameterError, "grad_bound"),
         (lambda: core.online_batch("mse", w, phi, th0, 1.0, 1.0, threads=0), InvalidParameterError, "threads"),
@@ -279,11 +279,13 @@ def test_bad_inputs_raise_typed_errors(robot_lq: tuple[np.ndarray, ...]) -> None
 
 # ---------------------------------------------------------------- the CLI
 def test_cli_regret_small_run(tmp_path: Path, robot: exp.Plant) -> None:
-    from instructmpc.cli import build_parser
+    import argparse
 
-    parser = build_parser()
+    # Only this module's subcommand: the full CLI also imports the other experiments.
+    parser = argparse.ArgumentParser(prog="instructmpc")
+    exp.register(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(["regret", "--out", str(tmp_path), "--T-max", "200", "--T-points", "2", "--episodes", "1", "--fixed-k", "2"])
-    assert args.func is not None
+    assert args.func is not None and args.T_max == 200 and args.fixed_k == [2]
     config = exp.RegretConfig(T_values=(60, 120), episodes=1, fixed_k=(2,), ld_k_max=3, ld_T=100)
     summary = exp.run(config, tmp_path, plants=[robot, exp.random_stable_plant()], log=False)
     with (tmp_path / "regret.csv").open() as fh:

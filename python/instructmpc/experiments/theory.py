@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from ..errors import InvalidParameterError
 from ..theory import (
@@ -46,6 +46,7 @@ from ..theory import (
     horizon_rule,
     theorem1_bound,
 )
+from ..theory.blas import blas_threads
 from ..theory.scenarios import ScenarioProcess
 
 __all__ = [
@@ -278,7 +279,7 @@ def loss_discrepancy_experiment(plant: Plant, config: RegretConfig) -> list[LdRo
     return rows
 
 
-def loglog_slope(T: Sequence[float], y: Sequence[float]) -> float:
+def loglog_slope(T: ArrayLike, y: ArrayLike) -> float:
     """Least-squares slope of log y vs log T over the points with y > 0 (NaN if < 2)."""
     t = np.asarray(T, dtype=np.float64)
     v = np.asarray(y, dtype=np.float64)
@@ -312,12 +313,12 @@ def summarize(rows: Sequence[RegretRow], ld_rows: Sequence[LdRow]) -> dict[str, 
                  max_identity_gap=max(r.identity_gap for r in sel))
         )
     for plant in sorted({r.plant for r in ld_rows}):
-        sel = [r for r in ld_rows if r.plant == plant]
-        ks = np.array([r.k for r in sel], dtype=np.float64)
-        ld = np.array([r.ld_max for r in sel])
+        lsel = [r for r in ld_rows if r.plant == plant]
+        ks = np.array([r.k for r in lsel], dtype=np.float64)
+        ld = np.array([r.ld_max for r in lsel])
         ok = ld > 1e-13 * ld.max()
         rate = float(np.exp(np.polyfit(ks[ok], np.log(ld[ok]), 1)[0])) if ok.sum() >= 2 else float("nan")
-        out["loss_discrepancy"].append(dict(plant=plant, rho=sel[0].rho, fitted_rate=rate, C=sel[0].C, C_F=sel[0].C_F, norm_F=sel[0].norm_F, bound_holds=bool(all(r.ld_max <= r.c_rho_k * (1 + 1e-9) for r in sel))))
+        out["loss_discrepancy"].append(dict(plant=plant, rho=lsel[0].rho, fitted_rate=rate, C=lsel[0].C, C_F=lsel[0].C_F, norm_F=lsel[0].norm_F, bound_holds=bool(all(r.ld_max <= r.c_rho_k * (1 + 1e-9) for r in lsel))))
     return out
 
 
@@ -384,16 +385,16 @@ def plot(rows: Sequence[RegretRow], ld_rows: Sequence[LdRow], out: Path) -> list
     lplants = list(dict.fromkeys(r.plant for r in ld_rows))
     fig, axes = plt.subplots(1, len(lplants), figsize=(6 * len(lplants), 4.5), squeeze=False)
     for ax, plant in zip(axes[0], lplants):
-        sel = [r for r in ld_rows if r.plant == plant]
-        ks = [r.k for r in sel]
-        ax.semilogy(ks, [r.ld_max for r in sel], "o-", label="max_t LD_t (exact)")
-        ax.semilogy(ks, [r.ld_mean for r in sel], "s-", ms=3, label="mean_t LD_t")
-        ax.semilogy(ks, [r.c_rho_k for r in sel], "k--", label=f"C ρ^k, ρ = ρ(F) = {sel[0].rho:.3f}, C = {sel[0].C:.3g}")
-        if np.isfinite(sel[0].paper_formula):
-            ax.semilogy(ks, [r.paper_formula for r in sel], "k:", label=f"paper's formula with ‖F‖ = {sel[0].norm_F:.3f}")
+        lsel = [r for r in ld_rows if r.plant == plant]
+        ks = [r.k for r in lsel]
+        ax.semilogy(ks, [r.ld_max for r in lsel], "o-", label="max_t LD_t (exact)")
+        ax.semilogy(ks, [r.ld_mean for r in lsel], "s-", ms=3, label="mean_t LD_t")
+        ax.semilogy(ks, [r.c_rho_k for r in lsel], "k--", label=f"C ρ^k, ρ = ρ(F) = {lsel[0].rho:.3f}, C = {lsel[0].C:.3g}")
+        if np.isfinite(lsel[0].paper_formula):
+            ax.semilogy(ks, [r.paper_formula for r in lsel], "k:", label=f"paper's formula with ‖F‖ = {lsel[0].norm_F:.3f}")
         ax.set_xlabel("horizon k")
         ax.set_ylabel("LD(L_t, ψ_t'Hψ_t)")
-        ax.set_title(f"{plant}: tailored-loss discrepancy (‖F‖₂ = {sel[0].norm_F:.2f})")
+        ax.set_title(f"{plant}\ntailored-loss discrepancy (‖F‖₂ = {lsel[0].norm_F:.2f})", fontsize=10)
         ax.legend(fontsize=7)
         ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
@@ -404,7 +405,13 @@ def plot(rows: Sequence[RegretRow], ld_rows: Sequence[LdRow], out: Path) -> list
 
 
 def run(config: RegretConfig, out: Path, plants: Sequence[Plant] | None = None, log: bool = True) -> dict[str, Any]:
-    """Runs both experiments, writes the CSVs, summary.json and the plots into ``out``."""
+    """Runs both experiments, writes the CSVs, summary.json and the plots into ``out``
+    (dense numpy solves with one BLAS thread; the Rust batches use ``config.threads``)."""
+    with blas_threads(1):
+        return _run(config, out, plants, log)
+
+
+def _run(config: RegretConfig, out: Path, plants: Sequence[Plant] | None, log: bool) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     plants = list(plants) if plants is not None else [robot_plant(), random_stable_plant()]
     t0 = time.perf_counter()
