@@ -8,8 +8,9 @@ sometimes an irrelevant news item. Every sentence comes in :data:`N_FAMILIES` pa
 families; families in :data:`HELD_OUT_FAMILIES` never enter the DPO preference store, so the
 fine-tuned model is also scored on phrasings it was never trained on.
 
-Scenario names are ``"<weather> <event>"``: weather in :data:`WEATHER`, event in
-:data:`EVENT_NAMES` (12 scenarios).
+Scenarios are ``"<weather> <event>"`` (12): weather in :data:`WEATHER`, event in
+:data:`EVENT_NAMES`. The language model scores the two factors separately (two L2D modules
+sharing one model, every name a single token), and ``p(weather, event) = p(weather) p(event)``.
 """
 
 from __future__ import annotations
@@ -19,9 +20,11 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
-    "ENERGY_TASK",
     "EVENT_NAMES",
-    "FEW_SHOT",
+    "EVENT_TASK",
+    "FEW_SHOT_EVENT",
+    "FEW_SHOT_WEATHER",
+    "WEATHER_TASK",
     "HELD_OUT_FAMILIES",
     "N_FAMILIES",
     "SCENARIO_NAMES",
@@ -32,24 +35,26 @@ __all__ = [
     "weather_class",
 ]
 
-WEATHER: tuple[str, ...] = ("sunny", "cloudy", "overcast")
+WEATHER: tuple[str, ...] = ("sunny", "cloudy", "rainy")
 EVENT_NAMES: tuple[str, ...] = ("normal", "deadline", "training", "event")
 SCENARIO_NAMES: tuple[str, ...] = tuple(f"{w} {e}" for w in WEATHER for e in EVENT_NAMES)
 N_FAMILIES = 5
 HELD_OUT_FAMILIES: frozenset[int] = frozenset({3, 4})
-#: Clearness-index thresholds (daily GHI / clear-sky GHI): >= 0.8 sunny, >= 0.5 cloudy, else overcast.
+#: Clearness-index thresholds (daily GHI / clear-sky GHI): >= 0.8 sunny, >= 0.5 cloudy, else rainy (overcast, rain or snow).
 CLEARNESS_THRESHOLDS = (0.8, 0.5)
 
-ENERGY_TASK = (
-    "Campus building energy forecast: from today's weather forecast and news, name today's weather "
-    "(sunny, cloudy or overcast) and the building's extra electricity load (normal, deadline, training or event)"
+#: Task lines of the two L2D modules (weather -> PV scenarios, news -> load scenarios).
+WEATHER_TASK = "Solar forecast for a campus building: from today's weather forecast and news, name today's weather: sunny, cloudy or rainy"
+EVENT_TASK = (
+    "Load forecast for a campus building: from today's news and messages, name today's extra electricity load: "
+    "normal (nothing special), deadline (many experiments running), training (a model fine-tuning job) or event (a public evening event)"
 )
 
 
 def weather_class(clearness: float) -> str:
     """Weather class of a daily clearness index."""
     hi, lo = CLEARNESS_THRESHOLDS
-    return "sunny" if clearness >= hi else ("cloudy" if clearness >= lo else "overcast")
+    return "sunny" if clearness >= hi else ("cloudy" if clearness >= lo else "rainy")
 
 
 def scenario_name(weather: str, event: str) -> str:
@@ -71,7 +76,7 @@ _WEATHER_TEXT: dict[str, tuple[str, ...]] = {
         "Clouds will come and go over Golden today",
         "The solar panels will see broken sunshine between passing clouds, the forecast says",
     ),
-    "overcast": (
+    "rainy": (
         "The weather forecast for today says heavy overcast with rain or snow",
         "Meteorologists expect a dark, grey day with thick clouds",
         "Forecast: overcast all day, little sunshine",
@@ -120,12 +125,17 @@ _NEWS: tuple[str, ...] = (
     "Stock markets were calm this morning",
 )
 
-#: Few-shot examples placed before every query (family 0 only, so held-out families stay unseen).
-FEW_SHOT: tuple[tuple[str, str], ...] = (
-    (f"{_WEATHER_TEXT['sunny'][0]}. {_EVENT_TEXT['normal'][0]}", "sunny normal"),
-    (f"{_WEATHER_TEXT['overcast'][0]}. {_EVENT_TEXT['deadline'][0]}", "overcast deadline"),
-    (f"{_WEATHER_TEXT['cloudy'][0]}. {_EVENT_TEXT['training'][0]}", "cloudy training"),
-    (f"{_WEATHER_TEXT['sunny'][0]}. {_EVENT_TEXT['event'][0]}", "sunny event"),
+#: Few-shot examples of the two modules (family 0 only, so held-out families stay unseen).
+FEW_SHOT_WEATHER: tuple[tuple[str, str], ...] = (
+    (f"{_WEATHER_TEXT['sunny'][0]}. {_EVENT_TEXT['training'][0]}", "sunny"),
+    (f"{_WEATHER_TEXT['rainy'][0]}. {_EVENT_TEXT['normal'][0]}", "rainy"),
+    (f"{_WEATHER_TEXT['cloudy'][0]}. {_EVENT_TEXT['event'][0]}", "cloudy"),
+)
+FEW_SHOT_EVENT: tuple[tuple[str, str], ...] = (
+    (f"{_WEATHER_TEXT['cloudy'][0]}. {_EVENT_TEXT['normal'][0]}", "normal"),
+    (f"{_WEATHER_TEXT['sunny'][0]}. {_EVENT_TEXT['deadline'][0]}", "deadline"),
+    (f"{_WEATHER_TEXT['rainy'][0]}. {_EVENT_TEXT['training'][0]}", "training"),
+    (f"{_WEATHER_TEXT['sunny'][0]}. {_EVENT_TEXT['event'][0]}", "event"),
 )
 
 
@@ -146,10 +156,12 @@ class DayContext:
 
 def make_context(rng: np.random.Generator, clearness: float, event: str, forecast_error: float = 0.1) -> DayContext:
     """One day's context: forecast class from ``clearness + N(0, forecast_error)``, an event
-    sentence, and with probability 1/2 a distractor news item, all in one random family."""
+    sentence, and with probability 1/2 a distractor news item at the end, all in one random
+    family. (There are 3 x 4 x 5 x 7 = 420 distinct texts, so days share texts and the L2D cache
+    saves language-model calls.)"""
     family = int(rng.integers(N_FAMILIES))
     forecast = weather_class(float(clearness + rng.normal(0.0, forecast_error)))
     parts = [_WEATHER_TEXT[forecast][family], _EVENT_TEXT[event][family]]
     if rng.uniform() < 0.5:
-        parts.insert(int(rng.integers(3)), _NEWS[int(rng.integers(len(_NEWS)))])
+        parts.append(_NEWS[int(rng.integers(len(_NEWS)))])
     return DayContext(". ".join(parts) + ".", family, forecast, weather_class(float(clearness)), event)

@@ -54,10 +54,12 @@ from ..envs.energy import (
     sample_load,
 )
 from .contexts_energy import (
-    ENERGY_TASK,
     EVENT_NAMES,
-    FEW_SHOT,
+    EVENT_TASK,
+    FEW_SHOT_EVENT,
+    FEW_SHOT_WEATHER,
     SCENARIO_NAMES,
+    WEATHER_TASK,
     WEATHER,
     DayContext,
     make_context,
@@ -96,7 +98,7 @@ class EnergyConfig:
     season_window: int = 30
     forecast_error: float = 0.1
     dpo_threshold: int = 500
-    dpo_steps: int = 60
+    dpo_epochs: float = 1.0
     dpo_batch: int = 8
     dpo_learning_rate: float = 5e-4
     model: str | None = None
@@ -138,7 +140,7 @@ def build_data(config: EnergyConfig) -> EnergyData:
     history = np.setdiff1d(np.arange(n), test)
     day0 = weather.index[0].normalize()
     dates = [(day0 + np.timedelta64(d, "D")).date().isoformat() for d in range(n)]
-    doy = np.array([(day0 + np.timedelta64(d, "D")).dayofyear - 1 for d in range(n)], dtype=np.int64)
+    doy = np.array([(day0 + np.timedelta64(d, "D")).day_of_year - 1 for d in range(n)], dtype=np.int64)
     ctx_rng = np.random.default_rng(config.seed + 1)
     contexts = {int(d): make_context(ctx_rng, float(clearness[d]), events[d], config.forecast_error) for d in test}
     return EnergyData(pv, load, clearness, [weather_class(float(k)) for k in clearness], events, doy, dates, test, history, contexts)
@@ -153,7 +155,7 @@ class ScenarioLibrary:
         hist = data.history
         self.load_by_event = {e: data.load[[d for d in hist if data.events[d] == e]].mean(0) for e in EVENT_NAMES}
         self.load_mean = data.load[hist].mean(0)
-        self._cache: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
+        self._cache: dict[int, tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]] = {}
 
     def _season(self, day: int) -> NDArray[np.int64]:
         d = self.data
@@ -161,15 +163,15 @@ class ScenarioLibrary:
         dist = np.minimum(dist, 365 - dist)
         return d.history[dist <= self.config.season_window]
 
-    def for_day(self, day: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """``(S, 48)`` scenario trajectories (today per scenario + tomorrow's prior) and the
-        ``(48,)`` context-free prior, for test day ``day``."""
+    def components(self, day: int) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """For test day ``day`` (kWh per hour): PV profile per weather class ``(3, 24)``, load
+        profile per event ``(4, 24)``, the season's mean PV ``(24,)`` and tomorrow's
+        context-free ``w`` in SoC units ``(24,)``."""
         if day in self._cache:
             return self._cache[day]
         d = self.data
         season = self._season(day)
-        pv_all = d.pv[season].mean(0)
-        pv_by_w = {}
+        pv_by_w = []
         for w in WEATHER:
             sel = [s for s in season if d.weather[s] == w]
             width = self.config.season_window
@@ -178,12 +180,19 @@ class ScenarioLibrary:
                 dist = np.abs(d.doy[d.history] - d.doy[day])
                 dist = np.minimum(dist, 365 - dist)
                 sel = [s for s in d.history[dist <= width] if d.weather[s] == w]
-            pv_by_w[w] = d.pv[sel].mean(0)
+            pv_by_w.append(d.pv[sel].mean(0))
         nxt = self._season(day + 1)
         tomorrow = (d.pv[nxt].mean(0) - self.load_mean) / self.cap
-        traj = np.stack([np.r_[(pv_by_w[w] - self.load_by_event[e]) / self.cap, tomorrow] for w in WEATHER for e in EVENT_NAMES])
+        out = (np.stack(pv_by_w), np.stack([self.load_by_event[e] for e in EVENT_NAMES]), d.pv[season].mean(0), tomorrow)
+        self._cache[day] = out
+        return out
+
+    def for_day(self, day: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``(S, 48)`` scenario trajectories in SoC units, ``S`` = 12 in :data:`SCENARIO_NAMES`
+        order (today per scenario, then tomorrow's prior), and the ``(48,)`` context-free prior."""
+        pv_w, load_e, pv_all, tomorrow = self.components(day)
+        traj = np.stack([np.r_[(pv_w[i] - load_e[j]) / self.cap, tomorrow] for i in range(len(WEATHER)) for j in range(len(EVENT_NAMES))])
         prior = np.r_[(pv_all - self.load_mean) / self.cap, tomorrow]
-        self._cache[day] = (traj, prior)
         return traj, prior
 
 
@@ -297,12 +306,39 @@ def closed_loop_benchmark(days: int = 500, seed: int = 0) -> tuple[float, int]:
 # --------------------------------------------------------------------------------------------
 # Language-model methods
 # --------------------------------------------------------------------------------------------
-def _make_l2d(config: EnergyConfig, runner: _Runner) -> Any:
+def _make_l2d(config: EnergyConfig, runner: _Runner) -> tuple[Any, Any]:
+    """The two L2D modules (weather -> PV, news -> load) sharing one language model."""
     from ..l2d import LanguageToDistribution
 
-    traj, _ = runner.lib.for_day(int(runner.data.test_days[0]))
-    scenarios = {name: traj[i, :, None] for i, name in enumerate(SCENARIO_NAMES)}
-    return LanguageToDistribution(scenarios, ENERGY_TASK, config.model, examples=FEW_SHOT)
+    pv_w, load_e, pv_all, _ = runner.lib.components(int(runner.data.test_days[0]))
+    cap, load_mean = runner.lib.cap, runner.lib.load_mean
+    weather = LanguageToDistribution({w: ((pv_w[i] - load_mean) / cap)[:, None] for i, w in enumerate(WEATHER)},
+                                     WEATHER_TASK, config.model, examples=FEW_SHOT_WEATHER)
+    event = LanguageToDistribution({e: ((pv_all - load_e[j]) / cap)[:, None] for j, e in enumerate(EVENT_NAMES)},
+                                   EVENT_TASK, weather.backend, examples=FEW_SHOT_EVENT)
+    return weather, event
+
+
+def _joint(p_weather: NDArray[np.float64], p_event: NDArray[np.float64]) -> NDArray[np.float64]:
+    """(B, 12) p(weather) p(event) in SCENARIO_NAMES order."""
+    return (p_weather[:, :, None] * p_event[:, None, :]).reshape(len(p_weather), -1)
+
+
+def _score(weather: Any, event: Any, contexts: Sequence[str], bar: Any = None, chunk: int = 32) -> NDArray[np.float64]:
+    """Joint probabilities (B, 12). Module-major order (all contexts through the weather module,
+    then the event module), so each module's prompt prefix is encoded once, not per chunk."""
+    ctx = list(contexts)
+    if not ctx:
+        return np.empty((0, len(SCENARIO_NAMES)))
+    parts = []
+    for module in (weather, event):
+        rows = []
+        for i in range(0, len(ctx), chunk):
+            rows.append(module.probabilities(ctx[i:i + chunk]))
+            if bar is not None:
+                bar.update(len(ctx[i:i + chunk]) / 2)
+        parts.append(np.vstack(rows))
+    return _joint(parts[0], parts[1])
 
 
 def _true_scenario(data: EnergyData, day: int) -> str:
@@ -310,85 +346,105 @@ def _true_scenario(data: EnergyData, day: int) -> str:
 
 
 def run_lm_methods(runner: _Runner, out: Path, progress: bool = True, log: Callable[[str], None] = print) -> dict[str, Any]:
-    """zero_shot and instructmpc over the test days. Returns per-method day results and LM stats."""
+    """zero_shot and instructmpc over the test days. Returns per-method day results and LM stats.
+
+    instructmpc: after each day the revealed PV and load rank the weather and event scenarios
+    (distance rule, ``best_vs_rest``: the closest against each other one); pairs from contexts of
+    held-out paraphrase families are not stored. When the store reaches ``dpo_threshold`` pairs,
+    one DPO round per module fine-tunes the shared model (LoRA); later days use the tuned model.
+    With a single round the tuned model does not change afterwards, so the remaining days are
+    scored in one batch (the same numbers as scoring them one by one).
+    """
     from ..finetune import DpoSettings, PreferenceStore, dpo_round, preference_pairs, save_adapter
 
     config, data = runner.config, runner.data
+    cap = runner.lib.cap
     days = [int(d) for d in data.test_days]
     contexts = [data.contexts[d].text for d in days]
-    l2d = _make_l2d(config, runner)
+    weather, event = _make_l2d(config, runner)
     t0 = time.perf_counter()
-    p_zero = np.empty((len(days), len(SCENARIO_NAMES)))
     bar = _progress(len(days), "zero-shot scoring", progress)
-    for i in range(0, len(days), 16):
-        p_zero[i:i + 16] = l2d.probabilities(contexts[i:i + 16])
-        bar.update(min(16, len(days) - i))
+    p_zero = _score(weather, event, contexts, bar)
     bar.close()
     score_seconds = time.perf_counter() - t0
     zero = [runner.run(d, runner.predictions("zero_shot", d, p_zero[i])) for i, d in enumerate(days)]
 
-    store_path = out / "preferences.jsonl"
-    if store_path.exists():
-        store_path.unlink()
-    store = PreferenceStore(store_path)
-    p_inst = np.empty_like(p_zero)
-    inst: list[DayResult] = []
-    tuned_from: int | None = None
-    dpo_metrics: dict[str, Any] | None = None
-    bar = _progress(len(days), "instructmpc closed loop", progress)
+    out.mkdir(parents=True, exist_ok=True)
+    stores = {}
+    for name in ("weather", "event"):
+        path = out / f"preferences_{name}.jsonl"
+        if path.exists():
+            path.unlink()
+        stores[name] = PreferenceStore(path)
+    tuned_from = len(days)
+    dpo_metrics: list[dict[str, Any]] = []
     for i, d in enumerate(days):
-        if tuned_from is None:
-            p = p_zero[i]
-        else:
-            p = l2d.probabilities([contexts[i]])[0]
-        p_inst[i] = p
-        inst.append(runner.run(d, runner.predictions("instructmpc", d, p)))
-        # The day is over: w is revealed; rank scenarios by distance over today's 24 hours.
-        if tuned_from is None and not data.contexts[d].held_out:
-            traj, _ = runner.lib.for_day(d)
-            window = runner.true_w48(d)[:HOURS, None]
-            pairs = preference_pairs(contexts[i], window, SCENARIO_NAMES, traj[:, :HOURS, None], strategy="best_vs_rest",
-                                     episode=i, t=0)
-            store.append(pairs)
-            if len(store) >= config.dpo_threshold:
-                bar.set_postfix_str(f"DPO on {len(store)} pairs")
-                settings = DpoSettings(learning_rate=config.dpo_learning_rate, max_steps=config.dpo_steps,
-                                       batch_size=config.dpo_batch, max_pairs=None, seed=config.seed)
-                m = dpo_round(l2d, list(store), settings, round_index=1, pairs_in_store=len(store))
-                dpo_metrics = asdict(m)
-                tuned_from = i + 1
-                try:
-                    save_adapter(l2d.backend, out / "adapter", {"pairs": len(store), "day_index": i})
-                except Exception as exc:  # noqa: BLE001 - saving is a convenience, not the result
-                    log(f"adapter not saved: {exc}")
-                log(f"DPO round after day {i + 1}: {m.steps} steps, {m.seconds:.0f} s, loss {m.loss_first:.3f} -> {m.loss_last:.3f}")
-        bar.update(1)
+        if data.contexts[d].held_out:
+            continue
+        pv_w, load_e, _, _ = runner.lib.components(d)
+        stores["weather"].append(preference_pairs(contexts[i], (data.pv[d] / cap)[:, None], WEATHER, (pv_w / cap)[:, :, None],
+                                                  strategy="best_vs_rest", episode=i))
+        stores["event"].append(preference_pairs(contexts[i], (data.load[d] / cap)[:, None], EVENT_NAMES, (load_e / cap)[:, :, None],
+                                                strategy="best_vs_rest", episode=i))
+        if sum(len(s) for s in stores.values()) >= config.dpo_threshold:
+            tuned_from = i + 1
+            break
+    n_pairs = {k: len(v) for k, v in stores.items()}
+    t1 = time.perf_counter()
+    if tuned_from < len(days):
+        for r, (name, module) in enumerate((("weather", weather), ("event", event)), 1):
+            share = max(1, math.ceil(config.dpo_epochs * n_pairs[name] / config.dpo_batch))
+            settings = DpoSettings(learning_rate=config.dpo_learning_rate, max_steps=share, batch_size=config.dpo_batch,
+                                   max_pairs=None, seed=config.seed)
+            if progress:
+                print(f"DPO round ({name}): {n_pairs[name]} pairs, {share} steps of {config.dpo_batch}", file=sys.stderr)
+            m = dpo_round(module, list(stores[name]), settings, round_index=r, pairs_in_store=n_pairs[name])
+            dpo_metrics.append({"module": name, **asdict(m)})
+            log(f"DPO {name}: {m.steps} steps, {m.seconds:.0f} s, loss {m.loss_first:.3f} -> {m.loss_last:.3f}")
+        try:
+            save_adapter(weather.backend, out / "adapter", {"pairs": n_pairs, "tuned_after_day_index": tuned_from})
+        except Exception as exc:  # noqa: BLE001 - saving is a convenience, not the result
+            log(f"adapter not saved: {exc}")
+    dpo_seconds = time.perf_counter() - t1
+    bar = _progress(len(days) - tuned_from, "instructmpc (tuned) scoring", progress)
+    p_inst = p_zero.copy()
+    if tuned_from < len(days):
+        p_inst[tuned_from:] = _score(weather, event, contexts[tuned_from:], bar)
     bar.close()
+    inst = zero[:tuned_from] + [runner.run(d, runner.predictions("instructmpc", d, p_inst[i])) for i, d in enumerate(days) if i >= tuned_from]
 
-    def accuracy(p: NDArray[np.float64], sel: Sequence[int]) -> float:
+    def accuracy(p: NDArray[np.float64], sel: Sequence[int], part: str = "joint") -> float:
         if not sel:
             return float("nan")
-        hits = [SCENARIO_NAMES[int(np.argmax(p[j]))] == _true_scenario(data, days[j]) for j in sel]
+        hits = []
+        for j in sel:
+            guess = SCENARIO_NAMES[int(np.argmax(p[j]))].split()
+            true = _true_scenario(data, days[j]).split()
+            hits.append(guess == true if part == "joint" else guess[0 if part == "weather" else 1] == true[0 if part == "weather" else 1])
         return float(np.mean(hits))
 
-    after = range(tuned_from if tuned_from is not None else len(days), len(days))
+    after = list(range(tuned_from, len(days)))
     seen = [j for j in after if not data.contexts[days[j]].held_out]
     held = [j for j in after if data.contexts[days[j]].held_out]
+    acc = {f"{m}_{fam}_{part}": accuracy(p, sel, part)
+           for m, p in (("zero_shot", p_zero), ("instructmpc", p_inst))
+           for fam, sel in (("seen", seen), ("held_out", held)) for part in ("joint", "weather", "event")}
+    true_idx = np.array([SCENARIO_NAMES.index(_true_scenario(data, d)) for d in days])
     stats = {
         "zero_shot_scoring_seconds": score_seconds,
-        "pairs": len(store),
+        "dpo_seconds": dpo_seconds,
+        "pairs": n_pairs,
         "dpo": dpo_metrics,
         "tuned_from_day_index": tuned_from,
-        "accuracy_after_tuning_days": {
-            "zero_shot_seen_families": accuracy(p_zero, seen), "zero_shot_held_out_families": accuracy(p_zero, held),
-            "instructmpc_seen_families": accuracy(p_inst, seen), "instructmpc_held_out_families": accuracy(p_inst, held),
-        },
+        "days_after_tuning": len(after),
+        "accuracy_after_tuning_days": acc,
         "mean_prob_true_after_tuning": {
-            "zero_shot": float(np.mean([p_zero[j, SCENARIO_NAMES.index(_true_scenario(data, days[j]))] for j in after])) if after else float("nan"),
-            "instructmpc": float(np.mean([p_inst[j, SCENARIO_NAMES.index(_true_scenario(data, days[j]))] for j in after])) if after else float("nan"),
+            "zero_shot": float(p_zero[after, true_idx[after]].mean()) if after else float("nan"),
+            "instructmpc": float(p_inst[after, true_idx[after]].mean()) if after else float("nan"),
         },
     }
-    np.savez_compressed(out / "probabilities.npz", zero_shot=p_zero, instructmpc=p_inst, names=np.array(SCENARIO_NAMES))
+    np.savez_compressed(out / "probabilities.npz", zero_shot=p_zero, instructmpc=p_inst, names=np.array(SCENARIO_NAMES),
+                        true_index=true_idx)
     return {"zero_shot": zero, "instructmpc": inst, "stats": stats}
 
 
