@@ -207,6 +207,7 @@ impl LqMpc {
         Ok((loss, grad))
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn check_online(&self, w: &[f64], phi: &[f64], p: usize, steps: usize, theta0: &[f64], radius: f64, grad_bound: f64) -> Result<()> {
         let (n, k) = (self.n, self.horizon);
         if p == 0 {
@@ -468,6 +469,46 @@ mod tests {
         assert!(matches!(mpc.online_delayed_ogd(LossKind::Mse, &w, &phi, p, steps, &theta0, -1.0, 1.0), Err(MpcError::InvalidParameter { .. })));
         assert!(matches!(mpc.online_delayed_ogd(LossKind::Mse, &w, &phi[1..], p, steps, &theta0, 1.0, 1.0), Err(MpcError::Shape { .. })));
         assert!(matches!(LossKind::parse("huber"), Err(MpcError::InvalidParameter { .. })));
+    }
+
+    #[test]
+    fn online_equals_naive_loop_with_theta_history() {
+        // The textbook form: keep θ_0..θ_T, l_s = ∇L_s(θ_s) from loss_grad_theta, then
+        // θ_{t+1} = Π(θ_t − η_t l_{t−k+1}). The production loop never stores θ history.
+        let k = 3;
+        let mpc = robot(k as i64);
+        let (steps, p, n) = (40, 2, 4);
+        let w: Vec<f64> = noise(steps * n, 21).iter().map(|v| 3.0 * v).collect();
+        let phi: Vec<f64> = noise(steps * p, 22).iter().map(|v| v.abs()).collect();
+        let (radius, gb) = (0.4, 2.0);
+        for kind in [LossKind::Tailored, LossKind::Mse, LossKind::Mae] {
+            let run = mpc.online_delayed_ogd(kind, &w, &phi, p, steps, &vec![0.0; p * k * n], radius, gb).unwrap();
+            let mut thetas = vec![vec![0.0; p * k * n]];
+            for t in 0..steps {
+                let mut th = thetas[t].clone();
+                if t + 1 >= k {
+                    let s = t + 1 - k;
+                    let (_, g) = mpc.loss_grad_theta(kind, &w[s * n..(s + k) * n], k, &phi[s * p..(s + 1) * p], &thetas[s]).unwrap();
+                    let eta = 2.0 * radius / (gb * (2.0 * (2.0 * k as f64 - 1.0) * (t + 1) as f64).sqrt());
+                    th.iter_mut().zip(&g).for_each(|(a, b)| *a -= eta * b);
+                    let nr = norm(&th);
+                    if nr > radius {
+                        th.iter_mut().for_each(|a| *a *= radius / nr);
+                    }
+                }
+                thetas.push(th);
+            }
+            for t in 0..steps {
+                let h = k.min(steps - t);
+                let mut wh = vec![0.0; k * n];
+                mpc.predict_into(&phi[t * p..(t + 1) * p], &thetas[t], h, &mut wh);
+                for i in 0..k * n {
+                    assert!((wh[i] - run.w_hat[t * k * n + i]).abs() <= 1e-13, "{kind:?} t={t} i={i}");
+                }
+            }
+            let last = &thetas[steps];
+            assert!(last.iter().zip(&run.theta_final).all(|(a, b)| (a - b).abs() <= 1e-13));
+        }
     }
 
     #[test]
