@@ -257,6 +257,7 @@ def test_bad_inputs_raise_typed_errors(robot_lq: tuple[np.ndarray, ...]) -> None
         (lambda: TheoryCore(A, B, Q, R, True), InvalidParameterError, "horizon"),
         (lambda: TheoryCore(A, B, Q, R, 0), ValueError, "horizon"),
         (lambda: ParameterBall(0.0), InvalidParameterError, "radius"),
+        (lambda: TheorySystem(A, B, Q, R, 2, 0), InvalidParameterError, "features"),
         (lambda: AffineL2D(4, 0, 2), InvalidParameterError, "k"),
         (lambda: ScenarioProcess(means=np.zeros((2, 3)), noise=-1.0), InvalidParameterError, "noise"),
         (lambda: ScenarioProcess(means=np.zeros((2, 3)), noise=0.1, stay=1.5), InvalidParameterError, "stay"),

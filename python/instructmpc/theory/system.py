@@ -73,9 +73,14 @@ class OnlineResult:
 
 
 class TheorySystem:
-    """The LQ plant (A, B, Q, R), horizon k and context dimension p of the theory mode."""
+    """The LQ plant (A, B, Q, R), horizon k and context dimension p (``features``) of the
+    theory mode. Attributes: ``mpc`` (:class:`LqMpc`), ``core`` (:class:`TheoryCore`), ``k``,
+    ``n``, ``model`` (:class:`AffineL2D`), ``P``, ``F``, ``H`` (n, n), ``M`` (k, n, n) with
+    ``M[j] = (F')^j P``, ``X`` (kn, kn) ``= [M_0 … M_{k-1}]' H [M_0 … M_{k-1}]``."""
 
     def __init__(self, A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike, horizon: int, features: int) -> None:
+        if not isinstance(features, (int, np.integer)) or isinstance(features, bool) or features < 1:
+            raise InvalidParameterError(f"features: must be an integer >= 1, got {features!r}")
         self.mpc = LqMpc(A, B, Q, R, horizon=horizon)
         self.core = TheoryCore(A, B, Q, R, horizon)
         self.k = int(horizon)
