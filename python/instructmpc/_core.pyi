@@ -2,10 +2,10 @@
 
 from typing import Optional, final
 
-from typing_extensions import disjoint_base
-
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+__all__ = ["solve_dare", "LqMpc", "RolloutResult", "BatteryMpc", "BatteryPlan", "TheoryCore", "__version__"]
 
 __version__: str
 
@@ -13,7 +13,6 @@ def solve_dare(A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike) -> NDArra
     """Stabilizing solution P (n, n) of ``P = A'PA - A'PB (R + B'PB)^{-1} B'PA + Q``."""
 
 @final
-@disjoint_base
 class RolloutResult:
     """One closed-loop episode."""
 
@@ -31,7 +30,6 @@ class RolloutResult:
         """Sum of stage costs plus the terminal cost x_T'Px_T."""
 
 @final
-@disjoint_base
 class LqMpc:
     """Closed-form unconstrained LQ MPC with terminal cost P (the DARE solution)."""
 
