@@ -13,7 +13,8 @@ from collections.abc import Callable
 import numpy as np
 
 H = 24
-CAP, PMAX, DT, ETA, LAM, RHO = 13.5, 5.0, 1.0, 0.95, 0.01, 1e-3
+TARIFF = np.array([0.247] * 8 + [0.65] * 2 + [1.105] * 2 + [0.65] * 2 + [1.105] * 5 + [0.65] * 5)
+CAP, PMAX, DT, ETA, LAM, RHO = 20.0, 5.0, 1.0, 0.95, 0.01, 1e-3  # the experiment's controller
 
 
 def _instances(n: int, seed: int = 0) -> list[tuple[float, np.ndarray, np.ndarray]]:
@@ -22,7 +23,7 @@ def _instances(n: int, seed: int = 0) -> list[tuple[float, np.ndarray, np.ndarra
     for _ in range(n):
         soc = float(rng.uniform(0, 1))
         w = rng.normal(-0.05, 0.12, H)
-        prices = rng.choice([0.247, 0.65, 1.105], H)
+        prices = np.roll(TARIFF, -int(rng.integers(24)))  # the Guangdong tariff from a random hour
         out.append((soc, w, prices))
     return out
 
@@ -106,7 +107,8 @@ def cvxpy_parametric_solver() -> Callable:
 
 
 def closed_loop_seconds(days: int = 500) -> tuple[float, int]:
-    """Wall time of the classic (ŵ = 0) and oracle closed loops over ``days`` days, no LM."""
+    """Wall time per method (mean of classic ŵ = 0 and oracle) of the closed loop over ``days``
+    days: 24 MPC solves and 24 Rint plant steps per day; data building excluded; no LM."""
     from instructmpc.experiments.energy import closed_loop_benchmark
 
     return closed_loop_benchmark(days)
@@ -117,15 +119,18 @@ def main() -> None:
 
     data = _instances(200)
     mpc = im.BatteryMpc(horizon=H, capacity_kwh=CAP, max_power_kw=PMAX, dt_h=DT, efficiency=ETA, spill_penalty=LAM, regularization=RHO)
+    cl, cv = clarabel_python_solver(), cvxpy_parametric_solver()
+    agree = max(max(abs(mpc.solve(*d).cost - cl(d)), abs(mpc.solve(*d).cost - cv(d))) / max(1.0, abs(cl(d))) for d in data[:10])
     t_ours = _best_of(lambda d: mpc.solve(*d), data)
-    t_cl = _best_of(clarabel_python_solver(), data)
-    t_cvx = _best_of(cvxpy_parametric_solver(), data[:50], repeats=3)
+    t_cl = _best_of(cl, data)
+    t_cvx = _best_of(cv, data[:50], repeats=3)
+    print(f"battery  same optimum in all three: max |diff| / max(1, |J|) = {agree:.1e} (10 instances)")
     print(f"battery  BatteryMpc.solve h={H}           {t_ours * 1e3:8.3f} ms")
     print(f"battery  clarabel python setup+solve     {t_cl * 1e3:8.3f} ms   ratio {t_cl / t_ours:6.1f}x (goal >= 3x)")
     print(f"battery  cvxpy Parameters re-solve       {t_cvx * 1e3:8.3f} ms   ratio {t_cvx / t_ours:6.1f}x (goal >= 10x)")
     try:
         secs, days = closed_loop_seconds(500)
-        print(f"battery  500-day closed loop (classic+oracle, no LM)  {secs:6.2f} s for {days} days per method (goal <= 10 s)")
+        print(f"battery  {days}-day closed loop, no LM        {secs:8.2f} s   per method, {days * 24} solves (goal <= 10 s)")
     except ImportError as exc:  # the experiment module is not there yet
         print(f"battery  500-day closed loop: skipped ({exc})")
 

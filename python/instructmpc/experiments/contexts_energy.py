@@ -43,12 +43,10 @@ HELD_OUT_FAMILIES: frozenset[int] = frozenset({3, 4})
 #: Clearness-index thresholds (daily GHI / clear-sky GHI): >= 0.8 sunny, >= 0.5 cloudy, else rainy (overcast, rain or snow).
 CLEARNESS_THRESHOLDS = (0.8, 0.5)
 
-#: Task lines of the two L2D modules (weather -> PV scenarios, news -> load scenarios).
-WEATHER_TASK = "Solar forecast for a campus building: from today's weather forecast and news, name today's weather: sunny, cloudy or rainy"
-EVENT_TASK = (
-    "Load forecast for a campus building: from today's news and messages, name today's extra electricity load: "
-    "normal (nothing special), deadline (many experiments running), training (a model fine-tuning job) or event (a public evening event)"
-)
+#: Task lines of the two L2D modules (weather -> PV scenarios, news -> load scenarios). Kept
+#: short: every DPO prompt and every scored context carries them.
+WEATHER_TASK = "Solar forecast. Today's weather: sunny, cloudy or rainy"
+EVENT_TASK = "Building load forecast. Today's extra load: normal, deadline, training or event"
 
 
 def weather_class(clearness: float) -> str:

@@ -98,8 +98,9 @@ class EnergyConfig:
     season_window: int = 30
     forecast_error: float = 0.1
     dpo_threshold: int = 500
-    dpo_epochs: float = 1.0
-    dpo_batch: int = 8
+    dpo_steps: int = 30
+    dpo_batch: int = 6
+    few_shot: bool = False
     dpo_learning_rate: float = 5e-4
     model: str | None = None
     battery: RintParams = field(default_factory=RintParams)
@@ -132,7 +133,7 @@ def build_data(config: EnergyConfig) -> EnergyData:
     n = pv.shape[0]
     rng = np.random.default_rng(config.seed)
     names, probs = list(EVENT_PROBS), np.array(list(EVENT_PROBS.values()))
-    events = [names[i] for i in rng.choice(len(names), n, p=probs)]
+    events = [names[int(i)] for i in rng.choice(np.arange(len(names)), size=n, p=probs)]
     load = np.stack([sample_load(rng, e) for e in events])
     if not (1 <= config.days <= n - 1 - 100):
         raise ValueError(f"days: must lie in [1, {n - 101}], got {config.days}")
@@ -313,9 +314,9 @@ def _make_l2d(config: EnergyConfig, runner: _Runner) -> tuple[Any, Any]:
     pv_w, load_e, pv_all, _ = runner.lib.components(int(runner.data.test_days[0]))
     cap, load_mean = runner.lib.cap, runner.lib.load_mean
     weather = LanguageToDistribution({w: ((pv_w[i] - load_mean) / cap)[:, None] for i, w in enumerate(WEATHER)},
-                                     WEATHER_TASK, config.model, examples=FEW_SHOT_WEATHER)
+                                     WEATHER_TASK, config.model, examples=FEW_SHOT_WEATHER if config.few_shot else ())
     event = LanguageToDistribution({e: ((pv_all - load_e[j]) / cap)[:, None] for j, e in enumerate(EVENT_NAMES)},
-                                   EVENT_TASK, weather.backend, examples=FEW_SHOT_EVENT)
+                                   EVENT_TASK, weather.backend, examples=FEW_SHOT_EVENT if config.few_shot else ())
     return weather, event
 
 
@@ -393,9 +394,11 @@ def run_lm_methods(runner: _Runner, out: Path, progress: bool = True, log: Calla
     t1 = time.perf_counter()
     if tuned_from < len(days):
         for r, (name, module) in enumerate((("weather", weather), ("event", event)), 1):
-            share = max(1, math.ceil(config.dpo_epochs * n_pairs[name] / config.dpo_batch))
+            # The CPU budget: dpo_steps optimizer steps in all, split by the modules' pair counts;
+            # each module trains on share x batch pairs sampled from its store.
+            share = max(1, round(config.dpo_steps * n_pairs[name] / max(1, sum(n_pairs.values()))))
             settings = DpoSettings(learning_rate=config.dpo_learning_rate, max_steps=share, batch_size=config.dpo_batch,
-                                   max_pairs=None, seed=config.seed)
+                                   max_pairs=min(n_pairs[name], share * config.dpo_batch), seed=config.seed)
             if progress:
                 print(f"DPO round ({name}): {n_pairs[name]} pairs, {share} steps of {config.dpo_batch}", file=sys.stderr)
             m = dpo_round(module, list(stores[name]), settings, round_index=r, pairs_in_store=n_pairs[name])
@@ -485,9 +488,9 @@ def run_experiment(config: EnergyConfig, out: Path, *, with_lm: bool = True, pro
         total = sum(r.cost for r in results[m])
         rows.append({"method": m, "days": len(days), "total_cost": round(total, 4), "reduction_pct": round(100.0 * (base - total) / base, 3)})
     with open(out / "summary.csv", "w", newline="") as fh:
-        wr = csv.DictWriter(fh, fieldnames=["method", "days", "total_cost", "reduction_pct"])
-        wr.writeheader()
-        wr.writerows(rows)
+        dw = csv.DictWriter(fh, fieldnames=["method", "days", "total_cost", "reduction_pct"])
+        dw.writeheader()
+        dw.writerows(rows)
     with open(out / "daily_costs.csv", "w", newline="") as fh:
         wr = csv.writer(fh)
         wr.writerow(["day_index", "date", "weather", "forecast", "event", "family", "held_out", "context"]
@@ -543,7 +546,8 @@ def _plots(out: Path, order: Sequence[str], results: dict[str, list[DayResult]])
 
 
 def _run(args: argparse.Namespace) -> int:
-    config = EnergyConfig(days=args.days, seed=args.seed, model=args.model, dpo_threshold=args.dpo_threshold)
+    config = EnergyConfig(days=args.days, seed=args.seed, model=args.model, dpo_threshold=args.dpo_threshold,
+                          dpo_steps=args.dpo_steps, dpo_batch=args.dpo_batch)
     out = Path(args.out)
     run = run_experiment(config, out, with_lm=not args.no_lm, progress=not args.quiet)
     print(f"Energy management, {config.days} days (seed {config.seed}); outputs in {out}")
@@ -561,6 +565,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--model", default=None, help="local Hugging Face checkpoint or .gguf (default: bundled SmolLM2-135M)")
     p.add_argument("--dpo-threshold", type=int, default=500, help="preference pairs that trigger the DPO round")
+    p.add_argument("--dpo-steps", type=int, default=EnergyConfig.dpo_steps, help="DPO optimizer steps in all (split over the two modules)")
+    p.add_argument("--dpo-batch", type=int, default=EnergyConfig.dpo_batch, help="pairs per DPO step")
     p.add_argument("--no-lm", action="store_true", help="skip zero_shot and instructmpc (no language model)")
     p.add_argument("--out", default="results/energy", help="output directory")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
