@@ -49,8 +49,7 @@ CALM = "calm"
 #: Scenario names, in library order: calm first, then the 8 compass directions the gust comes from.
 SCENARIO_NAMES: tuple[str, ...] = (CALM, "north", "northeast", "east", "southeast", "south", "southwest", "west", "northwest")
 ROBOT_TASK = (
-    "A robot follows a path outdoors. Predict the wind gust that hits the robot at the current step: "
-    "answer with the compass direction the gust comes from, or calm if no gust hits at this step"
+    "Robot wind forecast: name the direction a gust hitting the robot at this step comes from, or calm"
 )
 _OPPOSITE = {
     "north": "south", "south": "north", "east": "west", "west": "east",
@@ -263,7 +262,7 @@ class RobotContextGenerator:
     """
 
     families: tuple[str, ...] = TRAIN_FAMILIES
-    lead_steps: int = 2
+    lead_steps: int = 1
     distractor_prob: float = 0.3
 
     def __post_init__(self) -> None:
@@ -280,25 +279,37 @@ class RobotContextGenerator:
         """The sentence of one gust ``lead`` steps ahead (no distractor)."""
         return _gust_sentence(family, direction, strength, lead)
 
+    def _distract(self, text: str, rng: np.random.Generator) -> str:
+        if rng.random() < self.distractor_prob:
+            d = _DISTRACTORS[int(rng.integers(len(_DISTRACTORS)))].format(pct=int(rng.integers(2, 10)) * 10)
+            text = f"{d} {text}" if rng.random() < 0.5 else f"{text} {d}"
+        return text
+
     def contexts(self, episode: RobotEpisode, rng: np.random.Generator) -> list[str]:
-        """``T`` contexts for ``episode`` (deterministic given ``rng``)."""
+        """``T`` contexts for ``episode`` (deterministic given ``rng``).
+
+        A calm report is drawn after each gust (and at the start) and then *held* until the next
+        announcement, as a human operator's last message would be; so an episode has only a few
+        dozen distinct contexts (about ``(lead_steps + 1)`` per gust plus one calm report per
+        gap), which the L2D cache exploits.
+        """
         T = len(episode.labels)
         fam_of = {g: self.families[int(rng.integers(len(self.families)))] for g in episode.gusts}
-        calm_family = self.families[int(rng.integers(len(self.families)))]
         out: list[str] = []
+        calm_text: str | None = None
         for t in range(T):
             nxt = [g for g in episode.gusts if 0 <= g - t <= self.lead_steps]
             if nxt:
                 g = nxt[0]
                 z = episode.wind[g]
-                text = _gust_sentence(fam_of[g], compass_direction(z), gust_strength(z), g - t)
+                out.append(self._distract(_gust_sentence(fam_of[g], compass_direction(z), gust_strength(z), g - t), rng))
+                calm_text = None
             else:
-                options = _CALM_SENTENCES[calm_family]
-                text = options[int(rng.integers(len(options)))]
-            if rng.random() < self.distractor_prob:
-                d = _DISTRACTORS[int(rng.integers(len(_DISTRACTORS)))].format(pct=int(rng.integers(20, 100)) // 10 * 10)
-                text = f"{d} {text}" if rng.random() < 0.5 else f"{text} {d}"
-            out.append(text)
+                if calm_text is None:
+                    fam = self.families[int(rng.integers(len(self.families)))]
+                    options = _CALM_SENTENCES[fam]
+                    calm_text = self._distract(options[int(rng.integers(len(options)))], rng)
+                out.append(calm_text)
         return out
 
 

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from ..l2d.errors import InvalidArgumentError, ModelLoadError
+from ..l2d.hf import _layer_kv
 from .pairs import PreferencePair
 
 __all__ = ["DpoSettings", "DpoMetrics", "attach_lora", "dpo_round", "save_adapter", "load_adapter", "latest_adapter"]
@@ -37,13 +38,22 @@ class DpoSettings:
         batch_size: pairs per step.
         max_pairs: pairs sampled (without replacement, shuffled across scenarios) from the store
             for one round; ``None`` uses all of them.
+        engine: ``"prompt_shared"`` (default): the DPO loss of trl (sigmoid, ``beta``) computed
+            by this module, exploiting that every completion is one scenario token — one forward
+            per *prompt* scores the chosen and rejected completions of all its pairs, the shared
+            prompt prefix is run once per step and its (differentiable) KV cache reused, and the
+            reference log-probs come from one no-grad pass at the round's start. About 6x less
+            compute than ``"trl"`` (trl's ``DPOTrainer``, two full sequences per pair plus a
+            reference forward), which is kept for multi-token candidates and as the reference
+            implementation. ``batch_size`` counts pairs for trl and prompts for
+            ``prompt_shared``.
         lora_r, lora_alpha, lora_dropout, target_modules: the LoRA adapter.
         seed: shuffling/initialisation seed.
     """
 
-    learning_rate: float = 5e-4
-    beta: float = 0.1
-    max_steps: int = 30
+    learning_rate: float = 2e-3
+    beta: float = 0.5
+    max_steps: int = 24
     batch_size: int = 8
     max_pairs: int | None = 480
     lora_r: int = 8
@@ -51,12 +61,15 @@ class DpoSettings:
     lora_dropout: float = 0.0
     target_modules: tuple[str, ...] = ("q_proj", "k_proj", "v_proj", "o_proj")
     seed: int = 0
+    engine: str = "prompt_shared"
 
     def __post_init__(self) -> None:
         if not (self.learning_rate > 0):
             raise InvalidArgumentError("learning_rate", f"must be > 0, got {self.learning_rate}")
         if not (self.beta > 0):
             raise InvalidArgumentError("beta", f"must be > 0, got {self.beta}")
+        if self.engine not in ("prompt_shared", "trl"):
+            raise InvalidArgumentError("engine", f"must be 'prompt_shared' or 'trl', got {self.engine!r}")
         for name in ("max_steps", "batch_size", "lora_r"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
@@ -120,6 +133,9 @@ def dpo_round(
     """
     if len(pairs) == 0:
         raise InvalidArgumentError("pairs", "a DPO round needs at least one preference pair")
+    single = all(len(l2d.backend.encode(c)) == 1 for c in l2d.candidates)
+    if settings.engine == "prompt_shared" and single:
+        return _dpo_round_shared(l2d, pairs, settings, round_index, pairs_in_store)
     import tempfile
 
     import torch
@@ -197,6 +213,122 @@ def dpo_round(
         loss_first=float(logs[0]["loss"]) if logs else float("nan"),
         loss_last=float(logs[-1]["loss"]) if logs else float("nan"),
         reward_accuracy_last=float(logs[-1][acc_key]) if acc_key else float("nan"),
+        settings={k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(settings).items()},
+    )
+
+
+def _dpo_round_shared(
+    l2d: Any, pairs: Sequence[PreferencePair], settings: DpoSettings, round_index: int, pairs_in_store: int | None
+) -> DpoMetrics:
+    """DPO with single-token completions; see :class:`DpoSettings` ``engine``.
+
+    Loss per pair: ``-log σ(β [(log π(w|x) - log π_ref(w|x)) - (log π(l|x) - log π_ref(l|x))])``,
+    the reference being the policy at the start of the round. Token ids are exactly those the
+    scorer uses (prefix and suffix encoded separately), so training and scoring agree.
+    """
+    import torch
+
+    backend = l2d.backend
+    model = attach_lora(backend, settings)
+    torch.manual_seed(settings.seed + round_index)
+    rng = np.random.default_rng(settings.seed + round_index)
+    idx = rng.permutation(len(pairs))
+    if settings.max_pairs is not None:
+        idx = idx[: settings.max_pairs]
+    used = [pairs[i] for i in idx]
+    contexts = list(dict.fromkeys(p.context for p in used))
+    cpos = {c: i for i, c in enumerate(contexts)}
+    cand = {n: backend.encode(l2d.candidate(n))[0] for n in l2d.names}
+    by_ctx: list[list[tuple[int, int]]] = [[] for _ in contexts]
+    for p in used:
+        by_ctx[cpos[p.context]].append((cand[p.chosen], cand[p.rejected]))
+    prefix_ids = backend.encode(l2d.prefix)
+    suffix_ids = [backend.encode(l2d.suffix(c))[-backend.max_suffix_tokens :] for c in contexts]
+    n_pre = len(prefix_ids)
+    cache_kw = getattr(backend, "_cache_kw", "past_key_values")
+
+    def last_logprobs(rows: list[int]) -> Any:
+        """(len(rows), V) log-softmax at the end of prompts ``rows`` (differentiable)."""
+        from transformers import DynamicCache
+
+        seqs = [suffix_ids[r] for r in rows]
+        b, width = len(seqs), max(len(s) for s in seqs)
+        kwargs: dict[str, Any] = {"logits_to_keep": 1}
+        if n_pre:
+            pre = model(input_ids=torch.tensor([prefix_ids]), use_cache=True)
+            pkv = getattr(pre, "cache", None) or pre.past_key_values
+            cache = DynamicCache()
+            for li, (k, v) in enumerate(_layer_kv(pkv)):
+                cache.update(k.expand(b, -1, -1, -1), v.expand(b, -1, -1, -1), li)
+            kwargs[cache_kw] = cache
+            kwargs["use_cache"] = True
+        ids = torch.full((b, width), backend._pad_id, dtype=torch.long)
+        mask = torch.zeros((b, n_pre + width), dtype=torch.long)
+        mask[:, :n_pre] = 1
+        pos = torch.zeros((b, width), dtype=torch.long)
+        for i, sq in enumerate(seqs):
+            pad = width - len(sq)
+            ids[i, pad:] = torch.tensor(sq, dtype=torch.long)
+            mask[i, n_pre + pad :] = 1
+            pos[i, pad:] = torch.arange(len(sq)) + n_pre
+        out = model(input_ids=ids, attention_mask=mask, position_ids=pos, **kwargs)
+        return torch.log_softmax(out.logits[:, -1].float(), dim=-1)
+
+    def pair_terms(rows: list[int], lp: Any) -> tuple[Any, Any, Any]:
+        r_idx, w_tok, l_tok = [], [], []
+        for j, r in enumerate(rows):
+            for w, l_ in by_ctx[r]:
+                r_idx.append(j)
+                w_tok.append(w)
+                l_tok.append(l_)
+        ri = torch.tensor(r_idx)
+        return ri, lp[ri, torch.tensor(w_tok)], lp[ri, torch.tensor(l_tok)]
+
+    t0 = time.perf_counter()
+    # reference log-probs: the policy at the start of the round, no grad
+    model.eval()
+    with torch.no_grad():
+        chunks = []
+        for start in range(0, len(contexts), 16):
+            rows = list(range(start, min(start + 16, len(contexts))))
+            chunks.append(last_logprobs(rows))
+        ref = torch.cat(chunks)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=settings.learning_rate, weight_decay=0.0)
+    model.train()
+    losses: list[float] = []
+    accs: list[float] = []
+    order: list[int] = []
+    steps = 0
+    while steps < settings.max_steps:
+        if not order:
+            order = list(rng.permutation(len(contexts)))
+        rows = [int(order.pop()) for _ in range(min(settings.batch_size, len(order)))]
+        lp = last_logprobs(rows)
+        _, lw, ll = pair_terms(rows, lp)
+        _, rw_lp, rl_lp = pair_terms(rows, ref[torch.tensor(rows)])
+        margin = settings.beta * ((lw - rw_lp) - (ll - rl_lp))
+        loss = -torch.nn.functional.logsigmoid(margin).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+        accs.append(float((margin.detach() > 0).float().mean()))
+        steps += 1
+    model.eval()
+    seconds = time.perf_counter() - t0
+    backend.invalidate()
+    if hasattr(l2d, "clear_cache"):
+        l2d.clear_cache()
+    return DpoMetrics(
+        round=round_index,
+        pairs_in_store=len(pairs) if pairs_in_store is None else pairs_in_store,
+        pairs_used=len(used),
+        steps=steps,
+        seconds=seconds,
+        loss_first=losses[0],
+        loss_last=float(np.mean(losses[-3:])),
+        reward_accuracy_last=float(np.mean(accs[-3:])),
         settings={k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(settings).items()},
     )
 

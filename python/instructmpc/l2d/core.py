@@ -110,16 +110,23 @@ class LanguageToDistribution:
         self.stats = {"scored": 0, "cache_hits": 0, "fallbacks": 0}
 
     # -- prompt ---------------------------------------------------------------------------
+    _QUERY_HEAD = "Given the current context:"
+    _QUERY_TAIL = ", the expected scenario is"
+
     @property
     def prefix(self) -> str:
-        """The prompt part shared by every context (task + few-shot examples)."""
-        lines = [self.task + "."]
-        lines += [self._query(c) + " " + s.strip() + "." for c, s in self.examples]
-        return "\n".join(lines) + "\n"
+        """The prompt part shared by every context: task, few-shot examples, query head.
 
-    @staticmethod
-    def _query(context: str) -> str:
-        return f"Given the current context: {context}, the expected scenario is"
+        Its KV cache is computed once and reused for every context.
+        """
+        lines = [self.task + "."]
+        lines += [f"{self._QUERY_HEAD} {c}{self._QUERY_TAIL} {s.strip()}." for c, s in self.examples]
+        lines.append(self._QUERY_HEAD)
+        return "\n".join(lines)
+
+    def _query(self, context: str) -> str:
+        """The context-specific end of the prompt for an already sanitized context."""
+        return f" {context}{self._QUERY_TAIL}"
 
     def suffix(self, context: str) -> str:
         """The context-specific end of the prompt (after sanitizing)."""

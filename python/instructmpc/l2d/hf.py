@@ -150,6 +150,35 @@ def load_causal_lm(model: str | os.PathLike[str] | None = None) -> tuple[Any, An
     return lm, tok, ident
 
 
+def resolve_threads(num_threads: int | str | None) -> int | None:
+    """The torch thread count for ``num_threads``.
+
+    ``"auto"``: ``$INSTRUCTMPC_TORCH_THREADS`` if set; else 2 (the project machine's cores) when
+    the machine is otherwise idle (1-minute load average < 0.5), and 1 when other processes
+    compete for the cores — measured on the 2-core machine under load, a 2-thread forward of
+    SmolLM2-135M was 8x *slower* than a 1-thread one (OpenMP threads waiting on each other).
+    """
+    if num_threads is None:
+        return None
+    if num_threads == "auto":
+        env = os.environ.get("INSTRUCTMPC_TORCH_THREADS")
+        if env:
+            num_threads = env
+        else:
+            try:
+                load = os.getloadavg()[0]
+            except OSError:  # pragma: no cover - platforms without getloadavg
+                load = 0.0
+            return 2 if load < 0.5 else 1
+    try:
+        n = int(num_threads)
+    except (TypeError, ValueError):
+        raise InvalidArgumentError("num_threads", f"must be an int >= 1, None or 'auto', got {num_threads!r}") from None
+    if n < 1:
+        raise InvalidArgumentError("num_threads", f"must be >= 1, got {n}")
+    return n
+
+
 def _layer_kv(cache: Any) -> list[tuple[Any, Any]]:
     """Extract per-layer (key, value) tensors from a transformers cache object."""
     if hasattr(cache, "layers"):
@@ -162,15 +191,20 @@ def _layer_kv(cache: Any) -> list[tuple[Any, Any]]:
 class HFCausalLMBackend:
     """Score candidates with a local Hugging Face causal LM (CPU by default).
 
-    Prompts are scored in batches of ``batch_size``; the shared prefix is run once and its KV
-    cache is reused by every batch (it is recomputed when :attr:`version` changes). Suffixes are
-    truncated to their last ``max_suffix_tokens`` tokens.
+    The shared prefix is run once and its KV cache is reused by every batch (recomputed when
+    :attr:`version` changes). Suffixes are *left*-padded inside the batch (pads sit between the
+    prefix and the suffix, masked out, with position ids that continue the prefix), so every
+    row ends at the same position and only the last position's logits are computed
+    (``logits_to_keep``): one forward per batch scores all single-token candidates. A
+    multi-token candidate costs one extra forward per batch (sum of its tokens' log-probs).
+    Suffixes are truncated to their last ``max_suffix_tokens`` tokens.
 
     Args:
         model: ``None`` (bundled SmolLM2-135M-Instruct), a checkpoint directory or a ``.gguf`` file.
         batch_size: contexts per forward pass.
         max_suffix_tokens: cap on the tokens of one suffix (bounds the cost of huge contexts).
-        num_threads: torch intra-op threads (``None`` leaves torch's default).
+        num_threads: torch intra-op threads: an int, ``None`` (leave torch's setting) or
+            ``"auto"`` (default, see :func:`resolve_threads`).
     """
 
     def __init__(
@@ -178,8 +212,8 @@ class HFCausalLMBackend:
         model: str | os.PathLike[str] | None = None,
         *,
         batch_size: int = 16,
-        max_suffix_tokens: int = 192,
-        num_threads: int | None = None,
+        max_suffix_tokens: int = 96,
+        num_threads: int | str | None = "auto",
     ) -> None:
         if not isinstance(batch_size, int) or batch_size < 1:
             raise InvalidArgumentError("batch_size", f"must be a positive int, got {batch_size!r}")
@@ -187,8 +221,10 @@ class HFCausalLMBackend:
             raise InvalidArgumentError("max_suffix_tokens", f"must be an int >= 8, got {max_suffix_tokens!r}")
         import torch
 
-        if num_threads is not None:
-            torch.set_num_threads(int(num_threads))
+        threads = resolve_threads(num_threads)
+        if threads is not None:
+            torch.set_num_threads(threads)
+        self.num_threads = torch.get_num_threads()
         self.model, self.tokenizer, self.identifier = load_causal_lm(model)
         self.batch_size = batch_size
         self.max_suffix_tokens = max_suffix_tokens
@@ -196,11 +232,16 @@ class HFCausalLMBackend:
         self._prefix_key: tuple[int, str] | None = None
         self._prefix_kv: list[tuple[Any, Any]] = []
         self._prefix_logits: Any = None
+        self._prefix_len = 0
         self._cand_cache: dict[str, list[int]] = {}
         pad = self.tokenizer.pad_token_id
         if pad is None:
             pad = self.tokenizer.eos_token_id if self.tokenizer.eos_token_id is not None else 0
         self._pad_id = int(pad)
+        import inspect
+
+        params = inspect.signature(type(self.model).forward).parameters
+        self._cache_kw = "cache" if "cache" in params else "past_key_values"
 
     # -- adapters / invalidation ----------------------------------------------------------
     def invalidate(self) -> None:
@@ -235,8 +276,9 @@ class HFCausalLMBackend:
         if ids:
             with torch.inference_mode():
                 out = self.model(input_ids=torch.tensor([ids]), use_cache=True)
-            self._prefix_kv = [(k.detach(), v.detach()) for k, v in _layer_kv(out.past_key_values)]
-            self._prefix_logits = out.logits[0, -1].detach()
+            cache = getattr(out, "cache", None) or out.past_key_values
+            self._prefix_kv = [(k.detach(), v.detach()) for k, v in _layer_kv(cache)]
+            self._prefix_logits = out.logits[0, -1].detach().float()
         self._prefix_len = len(ids)
         self._prefix_key = key
 
@@ -250,8 +292,12 @@ class HFCausalLMBackend:
             cache.update(k.expand(batch, -1, -1, -1).contiguous(), v.expand(batch, -1, -1, -1).contiguous(), i)
         return cache
 
-    def _forward(self, seqs: list[list[int]]) -> Any:
-        """Log-softmax over the vocabulary at every position of each (right-padded) sequence."""
+    def _last_logprobs(self, seqs: list[list[int]], keep: int) -> Any:
+        """Log-softmax over the vocabulary at the last ``keep`` positions of each sequence.
+
+        Sequences are left-padded to a common width after the cached prefix. Returns a
+        ``(B, keep, V)`` float32 tensor; position ``-1`` predicts the token after the sequence.
+        """
         import torch
 
         b = len(seqs)
@@ -259,16 +305,24 @@ class HFCausalLMBackend:
         ids = torch.full((b, width), self._pad_id, dtype=torch.long)
         mask = torch.zeros((b, self._prefix_len + width), dtype=torch.long)
         mask[:, : self._prefix_len] = 1
+        pos = torch.zeros((b, width), dtype=torch.long)
         for i, s in enumerate(seqs):
-            ids[i, : len(s)] = torch.tensor(s, dtype=torch.long)
-            mask[i, self._prefix_len : self._prefix_len + len(s)] = 1
-        kwargs: dict[str, Any] = {"input_ids": ids, "attention_mask": mask, "use_cache": True}
+            pad = width - len(s)
+            ids[i, pad:] = torch.tensor(s, dtype=torch.long)
+            mask[i, self._prefix_len + pad :] = 1
+            pos[i, pad:] = torch.arange(len(s)) + self._prefix_len
+        kwargs: dict[str, Any] = {
+            "input_ids": ids,
+            "attention_mask": mask,
+            "position_ids": pos,
+            "use_cache": self._prefix_len > 0,
+            "logits_to_keep": keep,
+        }
         cache = self._cache_for(b)
         if cache is not None:
-            kwargs["past_key_values"] = cache
-            kwargs["position_ids"] = (torch.arange(width) + self._prefix_len).unsqueeze(0).expand(b, -1)
+            kwargs[self._cache_kw] = cache
         out = self.model(**kwargs)
-        return torch.log_softmax(out.logits.float(), dim=-1)
+        return torch.log_softmax(out.logits[:, -keep:].float(), dim=-1)
 
     def score(self, prefix: str, suffixes: Sequence[str], candidates: Sequence[str]) -> NDArray[np.float64]:
         """See :meth:`ScoringBackend.score`. Returns ``(B, S)`` log-probabilities."""
@@ -284,42 +338,34 @@ class HFCausalLMBackend:
             self._ensure_prefix(prefix)
             single = [j for j, ids in enumerate(cand_ids) if len(ids) == 1]
             multi = [j for j, ids in enumerate(cand_ids) if len(ids) > 1]
+            sel = torch.tensor([cand_ids[j][0] for j in single], dtype=torch.long)
             with torch.inference_mode():
                 for start in range(0, len(suffixes), self.batch_size):
                     chunk = suffixes[start : start + self.batch_size]
                     enc = [self.encode(s)[-self.max_suffix_tokens :] for s in chunk]
-                    if any(len(e) == 0 for e in enc):
-                        if self._prefix_len == 0:
-                            raise InvalidArgumentError("suffixes", "an empty prompt cannot be scored")
+                    if self._prefix_len == 0 and any(len(e) == 0 for e in enc):
+                        raise InvalidArgumentError("suffixes", "an empty prompt cannot be scored")
                     if single:
-                        sel = torch.tensor([cand_ids[j][0] for j in single])
-                        nonempty = [e if e else [] for e in enc]
-                        if all(nonempty):
-                            lp = self._forward(nonempty)
-                            last = torch.tensor([len(e) - 1 for e in nonempty])
-                            rows = lp[torch.arange(len(enc)), last][:, sel]
-                        else:  # an empty suffix: the prefix's last logits predict the candidate
-                            rows = torch.empty((len(enc), len(single)))
-                            for i, e in enumerate(enc):
-                                if e:
-                                    lp = self._forward([e])
-                                    rows[i] = lp[0, len(e) - 1, sel]
-                                else:
-                                    rows[i] = torch.log_softmax(self._prefix_logits.float(), -1)[sel]
+                        rows = torch.empty((len(enc), len(single)))
+                        live = [i for i, e in enumerate(enc) if e]
+                        if live:
+                            lp = self._last_logprobs([enc[i] for i in live], 1)[:, -1]
+                            rows[live] = lp[:, sel]
+                        for i, e in enumerate(enc):  # empty suffix: the prefix's last logits
+                            if not e:
+                                rows[i] = torch.log_softmax(self._prefix_logits, -1)[sel]
                         out[start : start + len(chunk), single] = rows.double().numpy()
                     for j in multi:
                         cids = cand_ids[j]
-                        seqs = [e + cids for e in enc]
-                        lp = self._forward(seqs)
-                        for i, e in enumerate(enc):
-                            total = 0.0
-                            for q, tok in enumerate(cids):
-                                pos = len(e) + q - 1
-                                if pos < 0:
-                                    total += float(torch.log_softmax(self._prefix_logits.float(), -1)[tok])
-                                else:
-                                    total += float(lp[i, pos, tok])
-                            out[start + i, j] = total
+                        q = len(cids)
+                        seqs = [e + cids[:-1] for e in enc]
+                        lp = self._last_logprobs(seqs, q)  # (B, q, V): position r predicts cids[r]
+                        tgt = torch.tensor(cids, dtype=torch.long)
+                        if any(not e for e in enc):
+                            raise InvalidArgumentError("suffixes", "empty suffixes need single-token candidates")
+                        out[start : start + len(chunk), j] = (
+                            lp[:, torch.arange(q), tgt].sum(dim=1).double().numpy()
+                        )
         except InvalidArgumentError:
             raise
         except Exception as exc:
