@@ -98,7 +98,7 @@ class EnergyConfig:
     season_window: int = 30
     forecast_error: float = 0.1
     dpo_threshold: int = 500
-    dpo_steps: int = 30
+    dpo_steps: int = 84  # ~1 epoch over the 500 pairs at batch 6
     dpo_batch: int = 6
     few_shot: bool = False
     dpo_learning_rate: float = 5e-4
