@@ -140,3 +140,16 @@ def test_closed_loop_ordering_and_no_fallbacks(runner) -> None:
         assert max(r.max_balance_residual for r in res) < 1e-9
         cost[m] = sum(r.cost for r in res)
     assert cost["oracle"] < 0.9 * cost["classic"], cost
+
+
+def test_cli_quick_run_without_lm(tmp_path) -> None:
+    pytest.importorskip("pvlib")
+    import csv
+
+    from instructmpc.cli import main
+
+    assert main(["energy", "--days", "3", "--no-lm", "--quiet", "--out", str(tmp_path)]) == 0
+    rows = list(csv.DictReader(open(tmp_path / "summary.csv")))
+    assert [r["method"] for r in rows] == ["classic", "prior", "oracle"]
+    assert set(rows[0]) == {"method", "days", "total_cost", "reduction_pct"} and rows[0]["reduction_pct"] == "0.0"
+    assert (tmp_path / "daily_costs.csv").exists() and (tmp_path / "daily_costs.png").exists()

@@ -75,6 +75,7 @@ __all__ = [
     "build_data",
     "closed_loop_benchmark",
     "register",
+    "replot",
     "run_experiment",
     "simulate_day",
 ]
@@ -499,7 +500,7 @@ def run_experiment(config: EnergyConfig, out: Path, *, with_lm: bool = True, pro
             c = data.contexts[d]
             wr.writerow([i, data.dates[d], data.weather[d], c.forecast_weather, c.event, c.family, int(c.held_out), c.text]
                         + [v for m in order for v in (round(results[m][i].cost, 5), round(results[m][i].purchases, 5), round(results[m][i].soc_end, 5))])
-    _plots(out, order, results)
+    _plots(out, order, {m: [r.cost for r in results[m]] for m in order}, int(lm_stats.get("tuned_from_day_index") or 0))
     run = {
         "config": {k: (asdict(v) if hasattr(v, "__dataclass_fields__") else v) for k, v in asdict(config).items()},
         "summary": rows,
@@ -518,7 +519,9 @@ def run_experiment(config: EnergyConfig, out: Path, *, with_lm: bool = True, pro
     return run
 
 
-def _plots(out: Path, order: Sequence[str], results: dict[str, list[DayResult]]) -> None:
+def _plots(out: Path, order: Sequence[str], costs: dict[str, list[float]], zoom_start: int = 0) -> None:
+    """``daily_costs.png`` (every day) and ``daily_costs_zoom.png`` (40 days from ``zoom_start``,
+    by default the first day after the DPO round)."""
     try:
         import matplotlib
 
@@ -527,27 +530,50 @@ def _plots(out: Path, order: Sequence[str], results: dict[str, list[DayResult]])
     except ImportError:  # pragma: no cover
         return
     colors = {"classic": "tab:gray", "prior": "tab:olive", "zero_shot": "tab:blue", "instructmpc": "tab:red", "oracle": "tab:green"}
-    n = len(results["classic"])
-    for name, rng_days, title in (("daily_costs.png", range(n), f"Daily electricity cost over {n} days"),
-                                  ("daily_costs_zoom.png", range(min(40, n)), "Daily electricity cost, first 40 days")):
+    n = len(costs["classic"])
+    z0 = min(max(0, zoom_start), max(0, n - 40))
+    totals = {m: sum(costs[m]) for m in order}
+    for name, rng_days, title in (
+        ("daily_costs.png", range(n), f"Daily electricity cost over {n} days"),
+        ("daily_costs_zoom.png", range(z0, min(n, z0 + 40)), f"Daily electricity cost, days {z0}-{min(n, z0 + 40) - 1}"),
+    ):
         fig, ax = plt.subplots(figsize=(12 if len(rng_days) > 40 else 8, 4))
         for m in order:
-            y = [results[m][i].cost for i in rng_days]
-            ax.plot(list(rng_days), y, label=m, color=colors.get(m), lw=0.8 if len(rng_days) > 40 else 1.4,
-                    marker=None if len(rng_days) > 40 else "o", ms=3)
+            y = [costs[m][i] for i in rng_days]
+            label = f"{m} ({totals[m]:.0f} CNY in all)" if name == "daily_costs.png" else m
+            ax.plot(list(rng_days), y, label=label, color=colors.get(m), lw=0.7 if len(rng_days) > 40 else 1.4,
+                    marker=None if len(rng_days) > 40 else "o", ms=3, alpha=0.85)
+        if name == "daily_costs.png" and 0 < zoom_start < n:
+            ax.axvline(zoom_start - 0.5, color="k", ls="--", lw=0.8)
+            ax.text(zoom_start, ax.get_ylim()[1] * 0.92, " DPO round", fontsize=8)
         ax.set_xlabel("experiment day")
         ax.set_ylabel("cost (CNY / day)")
         ax.set_title(title)
-        ax.legend(ncol=len(order), fontsize=8)
+        ax.legend(ncol=3 if name == "daily_costs.png" else len(order), fontsize=8, loc="upper right")
         ax.grid(alpha=0.3)
         fig.tight_layout()
         fig.savefig(out / name, dpi=130)
         plt.close(fig)
 
 
+def replot(out: Path) -> None:
+    """Redraw both plots from ``daily_costs.csv`` and ``run.json`` in ``out``."""
+    with open(out / "daily_costs.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    order = [m for m in METHODS if f"{m}_cost" in rows[0]]
+    costs = {m: [float(r[f"{m}_cost"]) for r in rows] for m in order}
+    run = json.loads((out / "run.json").read_text())
+    tuned = (run.get("lm") or {}).get("tuned_from_day_index") or 0
+    _plots(out, order, costs, int(tuned))
+
+
 def _run(args: argparse.Namespace) -> int:
-    config = EnergyConfig(days=args.days, seed=args.seed, model=args.model, dpo_threshold=args.dpo_threshold,
-                          dpo_steps=args.dpo_steps, dpo_batch=args.dpo_batch)
+    # Quick runs scale the DPO threshold with the number of days (500 pairs at 500 days, the
+    # paper); the default step budget is one epoch over the threshold's pairs.
+    threshold = args.dpo_threshold if args.dpo_threshold is not None else max(10, round(500 * args.days / 500))
+    steps = args.dpo_steps if args.dpo_steps is not None else max(1, math.ceil(threshold / args.dpo_batch))
+    config = EnergyConfig(days=args.days, seed=args.seed, model=args.model, dpo_threshold=threshold,
+                          dpo_steps=steps, dpo_batch=args.dpo_batch)
     out = Path(args.out)
     run = run_experiment(config, out, with_lm=not args.no_lm, progress=not args.quiet)
     print(f"Energy management, {config.days} days (seed {config.seed}); outputs in {out}")
@@ -564,8 +590,10 @@ def register(subparsers: Any) -> None:
     p.add_argument("--days", type=int, default=500, help="number of sampled days (500 = the paper; 20 = quick mode)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--model", default=None, help="local Hugging Face checkpoint or .gguf (default: bundled SmolLM2-135M)")
-    p.add_argument("--dpo-threshold", type=int, default=500, help="preference pairs that trigger the DPO round")
-    p.add_argument("--dpo-steps", type=int, default=EnergyConfig.dpo_steps, help="DPO optimizer steps in all (split over the two modules)")
+    p.add_argument("--dpo-threshold", type=int, default=None,
+                   help="preference pairs that trigger the DPO round (default: as many as days, i.e. 500 for the paper's run)")
+    p.add_argument("--dpo-steps", type=int, default=None,
+                   help="DPO optimizer steps in all, split over the two modules (default: one epoch over the threshold's pairs)")
     p.add_argument("--dpo-batch", type=int, default=EnergyConfig.dpo_batch, help="pairs per DPO step")
     p.add_argument("--no-lm", action="store_true", help="skip zero_shot and instructmpc (no language model)")
     p.add_argument("--out", default="results/energy", help="output directory")
