@@ -490,8 +490,7 @@ class RobotExperiment:
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
-        from matplotlib.collections import PatchCollection
-        from matplotlib.patches import Circle
+        from matplotlib.patches import Polygon
 
         cfg = self.config
         y = self.env.path()
@@ -506,17 +505,23 @@ class RobotExperiment:
                 continue
             S = np.stack([np.load(self._episode_path(m, e))["states"] for e in eps])  # (E, T+1, 4)
             pos = S[:, :, :2] + y[None]
-            mean, std = pos.mean(0), pos.std(0)
-            rad = np.sqrt((std**2).sum(-1))
+            mean = pos.mean(0)
+            # variance band: ±1 std of the deviation across the target path (its normal)
+            tang = np.gradient(y, axis=0)
+            normal = np.stack([-tang[:, 1], tang[:, 0]], axis=1)
+            normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-9)
+            dev = np.einsum("etd,td->et", pos - y[None], normal)
+            band = dev.std(0)[:, None] * normal
             err = np.linalg.norm(S[:, :, :2], axis=-1)
             for ax, lo, hi in ((axes[0], 0, cfg.T + 1), (axes[1], zoom_lo, zoom_hi + 1)):
-                ax.add_collection(PatchCollection([Circle(tuple(mean[t]), rad[t]) for t in range(lo, hi)], color=colors[m], alpha=0.06, lw=0))
+                up, dn = (mean + band)[lo:hi], (mean - band)[lo:hi]
+                ax.add_patch(Polygon(np.concatenate([up, dn[::-1]]), closed=True, color=colors[m], alpha=0.12, lw=0))
                 ax.plot(mean[lo:hi, 0], mean[lo:hi, 1], color=colors[m], lw=1.6, label=f"{m} (mean of {len(eps)})")
             zoom_pts.append(mean[zoom_lo : zoom_hi + 1])
             tt = np.arange(cfg.T + 1)
             axes[2].plot(tt, err.mean(0), color=colors[m], lw=1.3, label=m)
             axes[2].fill_between(tt, err.mean(0) - err.std(0), err.mean(0) + err.std(0), color=colors[m], alpha=0.15)
-        for ax, lo, hi, title in ((axes[0], 0, cfg.T + 1, "average trajectory (band: ±1 std)"), (axes[1], zoom_lo, zoom_hi + 1, f"zoom: steps {zoom_lo}-{zoom_hi} (gusts {', '.join(str(g) for g in gust0[:5])})")):
+        for ax, lo, hi, title in ((axes[0], 0, cfg.T + 1, "average trajectory (band: ±1 std across the path)"), (axes[1], zoom_lo, zoom_hi + 1, f"zoom: steps {zoom_lo}-{zoom_hi} (gusts {', '.join(str(g) for g in gust0[:5])})")):
             ax.plot(y[lo:hi, 0], y[lo:hi, 1], "k--", lw=1, label="target (astroid)")
             ax.set_aspect("equal", adjustable="datalim")
             ax.set_title(title)

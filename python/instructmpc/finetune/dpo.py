@@ -97,6 +97,10 @@ def attach_lora(backend: Any, settings: DpoSettings) -> Any:
 
     model = backend.model
     if isinstance(model, PeftModel):
+        # an adapter loaded from disk is frozen (peft saves inference_mode=True): unfreeze it
+        for name, param in model.named_parameters():
+            if "lora_" in name:
+                param.requires_grad_(True)
         return model
     cfg = LoraConfig(
         r=settings.lora_r,
