@@ -184,7 +184,8 @@ def build_scenario_library(
     average), i.e. the scenario for time ``t`` encodes the gust expected at offset 0.
     """
     rng = np.random.default_rng(seed)
-    wins, labels = [], []
+    wins: list[NDArray[np.float64]] = []
+    labels: list[str] = []
     for _ in range(episodes):
         ep = env.episode(rng)
         win = windows(ep.w, k)

@@ -141,7 +141,7 @@ def _atomic_savez(path: Path, **arrays: NDArray[Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     with open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
+        np.savez(fh, **arrays)  # type: ignore[arg-type]
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, path)
@@ -584,6 +584,7 @@ def run_live(exp: RobotExperiment, step_seconds: float, stream: Any = None) -> E
         while True:
             try:
                 current[0] = lines.get_nowait()
+                print(f"t={t:3d} new context: {current[0]!r}", flush=True)
             except queue.Empty:
                 break
         return current[0]

@@ -196,7 +196,7 @@ def dpo_round(
                 ex[key] = ids
             return ex
 
-        trainer.train_dataset = trainer.train_dataset.map(strip_eos)
+        trainer.train_dataset = trainer.train_dataset.map(strip_eos)  # type: ignore[union-attr]
         model.train()
         trainer.train()
     model.eval()

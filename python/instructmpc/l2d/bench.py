@@ -1,0 +1,78 @@
+"""Throughput of L2D scoring and the time of one DPO round (``python -m instructmpc.l2d.bench``).
+
+Prints JSON: contexts/s cold (batched, and one at a time), cached, for the thread count in use,
+and the time of a 240-pair DPO round (prompt-shared engine) plus the per-step time of trl's
+``DPOTrainer`` on the same pairs. Numbers go to ``docs/performance.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+
+import numpy as np
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--contexts", type=int, default=96)
+    ap.add_argument("--pairs", default="results/robot/run/pairs.jsonl")
+    ap.add_argument("--threads", default="auto")
+    ap.add_argument("--no-dpo", action="store_true")
+    ap.add_argument("--trl-steps", type=int, default=2)
+    args = ap.parse_args()
+
+    import torch
+
+    from ..envs import robot as R
+    from ..finetune import DpoSettings, PreferenceStore, dpo_round
+    from .core import LanguageToDistribution
+    from .hf import HFCausalLMBackend
+
+    env = R.RobotTracking()
+    lib = R.build_scenario_library(env, k=10, episodes=200, seed=12345)
+    out: dict[str, object] = {"loadavg_1min": os.getloadavg()[0]}
+    t0 = time.perf_counter()
+    backend = HFCausalLMBackend(None, num_threads=args.threads if args.threads == "auto" else int(args.threads))
+    out["model_load_s"] = time.perf_counter() - t0
+    out["torch_threads"] = torch.get_num_threads()
+    l2d = LanguageToDistribution(lib, R.ROBOT_TASK, model=backend, batch_size=16)
+    rng = np.random.default_rng(42)
+    gen = R.RobotContextGenerator()
+    ctx: list[str] = []
+    while len(ctx) < args.contexts:
+        ep = env.episode(rng)
+        ctx = list(dict.fromkeys(ctx + gen.contexts(ep, rng)))
+    ctx = ctx[: args.contexts]
+    l2d.probabilities(ctx[:4])  # warm-up (prefix KV)
+    l2d.clear_cache()
+    t0 = time.perf_counter()
+    l2d.probabilities(ctx)
+    out["cold_batched_ctx_per_s"] = len(ctx) / (time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    for _ in range(5):
+        l2d.probabilities(ctx)
+    out["cached_ctx_per_s"] = 5 * len(ctx) / (time.perf_counter() - t0)
+    l2d.clear_cache()
+    t0 = time.perf_counter()
+    for c in ctx[:16]:
+        l2d.probabilities([c])
+    out["cold_one_at_a_time_ctx_per_s"] = 16 / (time.perf_counter() - t0)
+    out["mean_suffix_tokens"] = float(np.mean([len(backend.encode(l2d.suffix(c))) for c in ctx]))
+    out["prefix_tokens"] = len(backend.encode(l2d.prefix))
+    if not args.no_dpo and os.path.exists(args.pairs):
+        pairs = PreferenceStore(args.pairs).pairs()[:240]
+        m = dpo_round(l2d, pairs, DpoSettings())
+        out["dpo_round_prompt_shared"] = {"pairs": m.pairs_used, "steps": m.steps, "seconds": m.seconds, "s_per_step": m.seconds / m.steps}
+        if args.trl_steps > 0:
+            fresh = LanguageToDistribution(lib, R.ROBOT_TASK, model=HFCausalLMBackend(None, num_threads=torch.get_num_threads()))
+            mt = dpo_round(fresh, pairs, DpoSettings(engine="trl", max_steps=args.trl_steps, batch_size=8))
+            out["dpo_trl_8_pairs_per_step"] = {"steps": mt.steps, "seconds": mt.seconds, "s_per_step": mt.seconds / mt.steps}
+    out["loadavg_1min_end"] = os.getloadavg()[0]
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
