@@ -224,3 +224,11 @@ def test_scenario_library_roundtrip_and_estimation(tmp_path) -> None:  # type: i
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         LanguageToDistribution(back, TASK, model=_FakeBackend()).probabilities(["x"])
+
+
+def test_a_local_checkpoint_directory_works_by_path(l2d: LanguageToDistribution) -> None:
+    """Any local Hugging Face checkpoint by path: here the cached safetensors copy of the bundled model."""
+    from instructmpc.l2d.hf import bundled_model_dir
+
+    by_path = LanguageToDistribution(_scenarios(), TASK, model=bundled_model_dir(), batch_size=8)
+    np.testing.assert_allclose(by_path.probabilities(CONTEXTS[:2]), l2d.probabilities(CONTEXTS[:2]), atol=1e-6)

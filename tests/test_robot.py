@@ -125,3 +125,42 @@ def test_cli_registers_robot_command() -> None:
 
     args = build_parser().parse_args(["robot", "--quick", "--out", "x", "--resume"])
     assert args.quick and args.resume and args.out == "x" and callable(args.func)
+
+
+def test_sigkill_mid_run_then_resume_loses_no_pair(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """A real kill (SIGKILL of the CLI process) while pairs are being written, then --resume."""
+    pytest.importorskip("torch")
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "killed"
+    pairs = out / "run" / "pairs.jsonl"
+    cmd = [sys.executable, "-m", "instructmpc", "robot", "--quick", "--no-progress", "--out", str(out)]
+    env = {**os.environ, "INSTRUCTMPC_TORCH_THREADS": "1"}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 240
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:
+            if pairs.exists() and pairs.read_text().count("\n") >= 8:
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, "the run ended before it could be killed"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    from instructmpc.finetune import PreferenceStore
+
+    before = {p.key for p in PreferenceStore(pairs)}
+    assert len(before) >= 8
+    done = subprocess.run(cmd + ["--resume"], env=env, capture_output=True, text=True, timeout=400)
+    assert done.returncode == 0, done.stderr[-2000:]
+    after_lines = pairs.read_text().splitlines()
+    after = {p.key for p in PreferenceStore(pairs)}
+    assert before <= after and len(after_lines) == len(after)
+    assert (out / "run" / "adapters" / "round-0001" / "instructmpc_adapter.json").is_file()
+    assert (out / "summary.csv").read_text().startswith("method,episodes,mean_cost,std_cost\n")

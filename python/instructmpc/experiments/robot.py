@@ -618,6 +618,10 @@ def _run(args: argparse.Namespace) -> int:
             over[name] = v
     cfg = replace(cfg, **over)
     out = Path(args.out if args.out else ("results/robot-quick" if args.quick else "results/robot"))
+    if args.overwrite and not (args.resume or args.live) and (out / "run").exists():
+        import shutil
+
+        shutil.rmtree(out / "run")
     exp = RobotExperiment(cfg, out, resume=args.resume or args.live, progress=not args.no_progress)
     if args.live:
         run_live(exp, args.step_seconds)
@@ -640,6 +644,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p = subparsers.add_parser("robot", help="robot-tracking experiment: classic, zero_shot, instructmpc (DPO), oracle")
     p.add_argument("--out", default=None, help="output directory (default results/robot, or results/robot-quick with --quick)")
     p.add_argument("--resume", action="store_true", help="continue a killed run in --out")
+    p.add_argument("--overwrite", action="store_true", help="discard a previous run in --out and start afresh")
     p.add_argument("--quick", action="store_true", help="tiny run (2 episodes of 60 steps, 16-pair DPO round) for tests")
     p.add_argument("--live", action="store_true", help="closed loop on one episode with contexts typed on stdin")
     p.add_argument("--step-seconds", type=float, default=0.5, help="live mode: seconds per control step")
