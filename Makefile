@@ -27,8 +27,10 @@ build: venv
 	$(VENV)/bin/maturin build --release --quiet --out dist
 	$(PIP) install -q --no-deps --force-reinstall dist/instructmpc-*.whl
 
+# The robot-tracking experiment end to end (classic, zero_shot, instructmpc with DPO, oracle;
+# bundled SmolLM2-135M): rewrites results/robot/ and docs/results-robot.md (~5-8 min here).
 demo: build
-	$(PY) -m instructmpc costs
+	$(PY) -m instructmpc robot --overwrite
 
 rust-test:
 	cargo test --workspace --quiet
