@@ -97,17 +97,9 @@ pub(crate) fn fixed_episode(mpc: &LqMpc, x0: &[f64], w: &[f64], w_hat: &[f64], s
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::test_util::noise;
     use nalgebra::DMatrix;
 
-    fn noise(len: usize, seed: u64) -> Vec<f64> {
-        let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-        (0..len)
-            .map(|_| {
-                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-                ((s >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
-            })
-            .collect()
-    }
 
     /// Every compiled size gives the generic loop's trajectory, to rounding.
     #[test]

@@ -16,6 +16,9 @@ pub mod riccati;
 pub mod rollout;
 pub mod theory;
 
+#[cfg(test)]
+mod test_util;
+
 #[cfg(feature = "python")]
 mod python;
 

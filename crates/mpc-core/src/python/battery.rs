@@ -5,7 +5,7 @@ use crate::MpcError;
 use numpy::PyArray1;
 use pyo3::prelude::*;
 
-use super::convert::{detached, to_pyerr, vec1, Input};
+use super::convert::{detached, float_arg, int_arg, to_pyerr, vec1, Input};
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<PyBatteryMpc>()?;
@@ -59,30 +59,6 @@ fn to_py_plan(py: Python<'_>, p: BatteryPlan) -> PyBatteryPlan {
     }
 }
 
-fn bad(py: Python<'_>, arg: &str, msg: String) -> PyErr {
-    to_pyerr(py, MpcError::InvalidParameter { arg: arg.to_string(), msg })
-}
-
-fn shown(obj: &Bound<'_, PyAny>) -> String {
-    obj.repr().map(|r| r.to_string()).unwrap_or_default()
-}
-
-/// A real scalar argument (bools rejected), as f64.
-fn float_arg(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<f64> {
-    if obj.is_instance_of::<pyo3::types::PyBool>() {
-        return Err(bad(obj.py(), arg, "must be a real number, got bool".into()));
-    }
-    obj.extract::<f64>().map_err(|_| bad(obj.py(), arg, format!("must be a real number, got {}", shown(obj))))
-}
-
-/// An integer argument (bools and floats rejected).
-fn int_arg(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<i64> {
-    if obj.is_instance_of::<pyo3::types::PyBool>() || obj.is_instance_of::<pyo3::types::PyFloat>() {
-        return Err(bad(obj.py(), arg, format!("must be an integer, got {}", shown(obj))));
-    }
-    obj.extract::<i64>().map_err(|_| bad(obj.py(), arg, format!("must be an integer, got {}", shown(obj))))
-}
-
 /// Constrained battery MPC (DESIGN §5) solved with Clarabel; see `docs/energy.md`.
 #[pyclass(name = "BatteryMpc", module = "instructmpc._core")]
 pub struct PyBatteryMpc {
@@ -118,7 +94,7 @@ impl PyBatteryMpc {
             Some(o) => {
                 let v = int_arg(o, "max_iter")?;
                 if !(1..=100_000).contains(&v) {
-                    return Err(bad(py, "max_iter", format!("must lie in [1, 100000], got {v}")));
+                    return Err(to_pyerr(py, MpcError::param("max_iter", format!("must lie in [1, 100000], got {v}"))));
                 }
                 v as u32
             }

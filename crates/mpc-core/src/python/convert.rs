@@ -146,3 +146,37 @@ pub fn matrix(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<nalgebra::DMatrix<f
     let data = input.data();
     Ok(nalgebra::DMatrix::from_row_slice(input.shape[0], input.shape[1], &data))
 }
+
+fn shown(obj: &Bound<'_, PyAny>) -> String {
+    obj.repr().map(|r| r.to_string()).unwrap_or_default()
+}
+
+fn bad_param(py: Python<'_>, arg: &str, msg: String) -> PyErr {
+    to_pyerr(py, MpcError::InvalidParameter { arg: arg.to_string(), msg })
+}
+
+/// An integer argument: bools, floats and values outside the 64-bit range are
+/// `InvalidParameterError`s naming the argument.
+pub fn int_arg(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<i64> {
+    if obj.is_instance_of::<pyo3::types::PyBool>() || obj.is_instance_of::<pyo3::types::PyFloat>() {
+        return Err(bad_param(obj.py(), arg, format!("must be an integer, got {}", shown(obj))));
+    }
+    obj.extract::<i64>().map_err(|_| bad_param(obj.py(), arg, format!("must be an integer in the 64-bit range, got {}", shown(obj))))
+}
+
+/// A real scalar argument (bools rejected), as f64.
+pub fn float_arg(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<f64> {
+    if obj.is_instance_of::<pyo3::types::PyBool>() {
+        return Err(bad_param(obj.py(), arg, "must be a real number, got bool".into()));
+    }
+    obj.extract::<f64>().map_err(|_| bad_param(obj.py(), arg, format!("must be a real number, got {}", shown(obj))))
+}
+
+/// `threads`: None (the global rayon pool) or an integer in 1..=1024.
+pub fn threads_arg(obj: Option<&Bound<'_, PyAny>>) -> PyResult<Option<usize>> {
+    let Some(obj) = obj.filter(|o| !o.is_none()) else { return Ok(None) };
+    match int_arg(obj, "threads")? {
+        t @ 1..=1024 => Ok(Some(t as usize)),
+        t => Err(bad_param(obj.py(), "threads", format!("must be between 1 and 1024, got {t}"))),
+    }
+}

@@ -1,11 +1,11 @@
 //! Bindings of the LQ part: `solve_dare`, `LqMpc`, `RolloutResult`.
 #![allow(non_snake_case)]
 
-use crate::{LqMpc, MpcError};
+use crate::LqMpc;
 use numpy::{PyArray1, PyArray2, PyArray3};
 use pyo3::prelude::*;
 
-use super::convert::{arr3, detached, dmatrix, mat2, matrix, to_pyerr, vec1, Input};
+use super::convert::{arr3, detached, dmatrix, int_arg, mat2, matrix, threads_arg, vec1, Input};
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(solve_dare, m)?)?;
@@ -45,17 +45,6 @@ impl RolloutResult {
 #[pyclass(name = "LqMpc", module = "instructmpc._core", frozen)]
 pub struct PyLqMpc {
     inner: LqMpc,
-}
-
-/// An integer argument; bools, floats and out-of-range values are typed errors.
-fn int_arg(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<i64> {
-    if obj.is_instance_of::<pyo3::types::PyBool>() {
-        return Err(to_pyerr(obj.py(), MpcError::InvalidParameter { arg: arg.into(), msg: "must be an integer, got bool".into() }));
-    }
-    obj.extract::<i64>().map_err(|_| {
-        let shown = obj.repr().map(|r| r.to_string()).unwrap_or_default();
-        to_pyerr(obj.py(), MpcError::InvalidParameter { arg: arg.into(), msg: format!("must be an integer in the 64-bit range, got {shown}") })
-    })
 }
 
 impl PyLqMpc {
@@ -180,16 +169,7 @@ impl PyLqMpc {
 
     #[pyo3(signature = (x0, w, w_hat, threads=None))]
     fn rollout_batch<'py>(&self, py: Python<'py>, x0: &Bound<'py, PyAny>, w: &Bound<'py, PyAny>, w_hat: &Bound<'py, PyAny>, threads: Option<&Bound<'py, PyAny>>) -> PyResult<Bound<'py, PyArray1<f64>>> {
-        let threads = match threads {
-            None => None,
-            Some(t) => {
-                let t = int_arg(t, "threads")?;
-                if !(1..=1024).contains(&t) {
-                    return Err(to_pyerr(py, MpcError::InvalidParameter { arg: "threads".into(), msg: format!("must be between 1 and 1024, got {t}") }));
-                }
-                Some(t as usize)
-            }
-        };
+        let threads = threads_arg(threads)?;
         let (n, k) = (self.n(), self.inner.horizon());
         let x0 = Input::new(x0, "x0", 2)?;
         x0.expect(py, "x0", &[(None, "episodes E"), (Some(n), "state dimension n")])?;

@@ -11,7 +11,7 @@ use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayDyn};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use super::convert::{detached, mat2, matrix, to_pyerr, vec1, Input};
+use super::convert::{detached, float_arg, int_arg, mat2, matrix, threads_arg, to_pyerr, vec1, Input};
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<TheoryCore>()?;
@@ -27,33 +27,6 @@ fn loss_kind(py: Python<'_>, name: &Bound<'_, PyAny>) -> PyResult<LossKind> {
     LossKind::parse(&name).map_err(|e| to_pyerr(py, e))
 }
 
-/// A real scalar argument; bools and non-numbers are typed errors naming the argument.
-fn float_arg(py: Python<'_>, obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<f64> {
-    if obj.is_instance_of::<pyo3::types::PyBool>() {
-        return Err(to_pyerr(py, MpcError::param(arg, "must be a real number, got bool")));
-    }
-    obj.extract::<f64>().map_err(|_| {
-        let shown = obj.repr().map(|r| r.to_string()).unwrap_or_default();
-        to_pyerr(py, MpcError::param(arg, format!("must be a real number, got {shown}")))
-    })
-}
-
-/// `threads`: None or an integer in 1..=1024.
-fn threads_arg(py: Python<'_>, obj: Option<&Bound<'_, PyAny>>) -> PyResult<Option<usize>> {
-    let Some(obj) = obj else { return Ok(None) };
-    if obj.is_none() {
-        return Ok(None);
-    }
-    if obj.is_instance_of::<pyo3::types::PyBool>() {
-        return Err(to_pyerr(py, MpcError::param("threads", "must be an integer, got bool")));
-    }
-    match obj.extract::<i64>() {
-        Ok(t) if (1..=1024).contains(&t) => Ok(Some(t as usize)),
-        Ok(t) => Err(to_pyerr(py, MpcError::param("threads", format!("must be between 1 and 1024, got {t}")))),
-        Err(_) => Err(to_pyerr(py, MpcError::param("threads", "must be an integer or None"))),
-    }
-}
-
 /// Closed-form LQ MPC with the theory-mode kernels (Theorem 1 / Corollary 1).
 #[pyclass(name = "TheoryCore", module = "instructmpc._core", frozen)]
 pub struct TheoryCore {
@@ -64,10 +37,7 @@ pub struct TheoryCore {
 impl TheoryCore {
     #[new]
     fn new(py: Python<'_>, A: &Bound<'_, PyAny>, B: &Bound<'_, PyAny>, Q: &Bound<'_, PyAny>, R: &Bound<'_, PyAny>, horizon: &Bound<'_, PyAny>) -> PyResult<Self> {
-        if horizon.is_instance_of::<pyo3::types::PyBool>() {
-            return Err(to_pyerr(py, MpcError::param("horizon", "must be an integer, got bool")));
-        }
-        let horizon: i64 = horizon.extract().map_err(|_| to_pyerr(py, MpcError::param("horizon", "must be an integer")))?;
+        let horizon = int_arg(horizon, "horizon")?;
         let (a, b, q, r) = (matrix(A, "A")?, matrix(B, "B")?, matrix(Q, "Q")?, matrix(R, "R")?);
         let inner = detached(py, move || LqMpc::new(a, b, q, r, horizon))?;
         Ok(TheoryCore { inner })
@@ -119,9 +89,9 @@ impl TheoryCore {
     fn online_batch<'py>(&self, py: Python<'py>, loss: &Bound<'py, PyAny>, w: &Bound<'py, PyAny>, phi: &Bound<'py, PyAny>, theta0: &Bound<'py, PyAny>, radius: &Bound<'py, PyAny>, grad_bound: &Bound<'py, PyAny>, threads: Option<&Bound<'py, PyAny>>) -> PyResult<Bound<'py, PyDict>> {
         let (n, k) = (self.inner.n(), self.inner.horizon());
         let kind = loss_kind(py, loss)?;
-        let radius = float_arg(py, radius, "radius")?;
-        let grad_bound = float_arg(py, grad_bound, "grad_bound")?;
-        let threads = threads_arg(py, threads)?;
+        let radius = float_arg(radius, "radius")?;
+        let grad_bound = float_arg(grad_bound, "grad_bound")?;
+        let threads = threads_arg(threads)?;
         let w = Input::new(w, "w", 3)?;
         w.expect(py, "w", &[(None, "episodes E"), (None, "T"), (Some(n), "state dimension n")])?;
         let (episodes, steps) = (w.shape[0], w.shape[1]);
