@@ -164,3 +164,26 @@ def test_sigkill_mid_run_then_resume_loses_no_pair(tmp_path) -> None:  # type: i
     assert before <= after and len(after_lines) == len(after)
     assert (out / "run" / "adapters" / "round-0001" / "instructmpc_adapter.json").is_file()
     assert (out / "summary.csv").read_text().startswith("method,episodes,mean_cost,std_cost\n")
+
+
+def test_live_mode_turns_typed_lines_into_contexts(experiment, capsys) -> None:  # type: ignore[no-untyped-def]
+    """`--live`: each line read from the stream becomes the context from the next step on, the
+    predictions follow it, and the episode's pairs go into the store."""
+    import io
+
+    from instructmpc.experiments.robot import run_live
+
+    line = "Weather radar: a strong gust from the west arrives now."
+    stream = io.StringIO(line + "\n")
+    before, rounds_before = len(experiment.store), experiment._rounds_done
+    res = run_live(experiment, step_seconds=0.01, stream=stream)
+    out = capsys.readouterr().out
+    assert f"new context: {line!r}" in out
+    first = next(int(s.split("=")[1].split()[0]) for s in out.splitlines() if "new context" in s)
+    # From the step the line arrived on, the L2D was given that line (a DPO round may have
+    # run later in the episode, so compare only up to the first one).
+    if rounds_before == experiment._rounds_done:
+        expect = experiment.l2d.probabilities([line])[0]
+        np.testing.assert_allclose(res.probs[first], expect, atol=1e-6)
+    assert len(experiment.store) > before
+    assert np.isfinite(res.cost)
