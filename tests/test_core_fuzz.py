@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 import instructmpc as im
+from instructmpc._core import TheoryCore
 
 floats = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True, width=64),
@@ -108,3 +109,53 @@ def test_fuzz_act(x, w_hat) -> None:
 def test_fuzz_rollout_any_input(x0, w, w_hat) -> None:
     call(MPC.rollout, x0, w, w_hat)
     call(MPC.rollout_batch, x0, w, w_hat)
+
+
+scalars = st.one_of(floats, st.integers(-3, 30), st.sampled_from([None, True, "x", 2.5, -1, 0]))
+
+
+@given(scalars, scalars, scalars, st.one_of(st.none(), scalars), st.one_of(st.none(), scalars))
+def test_fuzz_battery_constructor(horizon, capacity, power, dt, efficiency) -> None:
+    kw = {k: v for k, v in (("dt_h", dt), ("efficiency", efficiency)) if v is not None}
+    call(im.BatteryMpc, horizon=horizon, capacity_kwh=capacity, max_power_kw=power, **kw)
+
+
+BATTERY = im.BatteryMpc(horizon=4, capacity_kwh=10.0, max_power_kw=3.0)
+
+
+@given(scalars, arrays(2), arrays(2))
+def test_fuzz_battery_solve(soc, w_hat, prices) -> None:
+    try:
+        plan = BATTERY.solve(soc, w_hat, prices)
+    except (im.MpcError, TypeError):
+        return
+    # Whatever the inputs, a returned plan is finite (a failed solve falls back, never NaN).
+    for part in (plan.u, plan.soc, plan.grid_serve, plan.spill):
+        assert np.all(np.isfinite(part))
+
+
+@given(st.tuples(st.integers(1, 4), st.integers(0, 8), st.integers(0, 4), st.integers(1, 3)).flatmap(
+    lambda a: st.tuples(
+        hnp.arrays(np.float64, (a[0], a[1], 4), elements=floats),
+        hnp.arrays(np.float64, (a[0], a[1], a[3] + a[2] % 2), elements=floats),
+        hnp.arrays(np.float64, (a[3], 3, 4 - a[2] // 4), elements=floats),
+    )
+), st.sampled_from(["tailored", "mse", "mae", "l2", 3]), scalars, scalars)
+def test_fuzz_theory_core(data, loss, radius, grad_bound) -> None:
+    w, phi, theta0 = data
+    core = TheoryCore(MPC.A, MPC.B, MPC.Q, MPC.R, 3)
+    call(core.online_batch, loss, w, phi, theta0, radius, grad_bound)
+    call(core.disturbance_sums, w[0])
+    call(core.loss_grad, loss, w[0][:3], phi[0][0] if phi.shape[1] else phi[0], theta0)
+    with np.errstate(over="ignore", invalid="ignore"):
+        norms = np.abs(phi[0]).sum(axis=-1)
+    call(core.tailored_loss_discrepancy, w[0], norms)
+
+
+@given(arrays(), arrays(), arrays(), arrays())
+def test_fuzz_theory_core_any_input(w, phi, theta0, phi_norms) -> None:
+    core = TheoryCore(MPC.A, MPC.B, MPC.Q, MPC.R, 3)
+    call(core.online_batch, "tailored", w, phi, theta0, 1.0, 1.0)
+    call(core.loss_grad, "mse", w, phi, theta0)
+    call(core.tailored_loss_discrepancy, w, phi_norms)
+    call(core.disturbance_sums, w)
