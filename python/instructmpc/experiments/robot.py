@@ -40,6 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._core import LqMpc
+from .._durable import atomic_savez, atomic_write, atomic_write_text
 from ..control import perfect_predictions, zero_predictions
 from ..envs import robot as R
 from ..finetune.dpo import DpoSettings
@@ -124,29 +125,6 @@ class RobotExperimentConfig:
         return d
 
 
-# ---------------------------------------------------------------------------------------------
-# small durable-file helpers
-# ---------------------------------------------------------------------------------------------
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w", encoding="utf-8") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
-def _atomic_savez(path: Path, **arrays: NDArray[Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)  # type: ignore[arg-type]
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
 def _cost(states: NDArray[np.float64], inputs: NDArray[np.float64], Q: NDArray[np.float64], Rm: NDArray[np.float64], P: NDArray[np.float64]) -> float:
     """``sum_t x'Qx + u'Ru`` over ``t < T`` plus ``x_T' P x_T``."""
     x = states[:-1]
@@ -212,13 +190,13 @@ class RobotExperiment:
     # -- persistence ----------------------------------------------------------------------
     def _save_state(self) -> None:
         self.state["timings"] = self.timings
-        _atomic_write_text(self.run_dir / _STATE, json.dumps(self.state, indent=1))
+        atomic_write_text(self.run_dir / _STATE, json.dumps(self.state, indent=1))
 
     def _episode_path(self, method: str, e: int) -> Path:
         return self.run_dir / "episodes" / f"{method}-{e:03d}.npz"
 
     def _record(self, method: str, e: int, res: EpisodeResult) -> None:
-        _atomic_savez(self._episode_path(method, e), states=res.states, inputs=res.inputs, probs=res.probs)
+        atomic_savez(self._episode_path(method, e), states=res.states, inputs=res.inputs, probs=res.probs)
         self.state["episodes"].setdefault(method, {})[str(e)] = res.cost
         self._save_state()
 
@@ -457,17 +435,17 @@ class RobotExperiment:
             c = self.costs(m)
             rows.append({"method": m, "episodes": len(c), "mean_cost": float(c.mean()) if len(c) else float("nan"), "std_cost": float(c.std(ddof=1)) if len(c) > 1 else 0.0})
         lines = ["method,episodes,mean_cost,std_cost"] + [f"{r['method']},{r['episodes']},{r['mean_cost']:.4f},{r['std_cost']:.4f}" for r in rows]
-        _atomic_write_text(self.out / "summary.csv", "\n".join(lines) + "\n")
+        atomic_write_text(self.out / "summary.csv", "\n".join(lines) + "\n")
         ep_lines = ["episode,seed," + ",".join(METHODS)]
         for e in range(cfg.episodes):
             vals = [self.state["episodes"].get(m, {}).get(str(e)) for m in METHODS]
             ep_lines.append(f"{e},{cfg.seed}," + ",".join("" if v is None else f"{v:.4f}" for v in vals))
-        _atomic_write_text(self.out / "episodes.csv", "\n".join(ep_lines) + "\n")
+        atomic_write_text(self.out / "episodes.csv", "\n".join(ep_lines) + "\n")
         h_lines = ["stage,family_set,contexts,p_true,accuracy,p_true_gust_steps,accuracy_gust_steps"]
         for stage, res in self.state["heldout"].items():
             for fam, r in res.items():
                 h_lines.append(f"{stage},{fam},{r['contexts']},{r['p_true']:.4f},{r['accuracy']:.4f},{r['p_true_gust_steps']:.4f},{r['accuracy_gust_steps']:.4f}")
-        _atomic_write_text(self.out / "heldout.csv", "\n".join(h_lines) + "\n")
+        atomic_write_text(self.out / "heldout.csv", "\n".join(h_lines) + "\n")
         extra = {
             "rounds": self.state["rounds"],
             "warmup_episodes": self.state.get("warmup_done", 0),
@@ -477,7 +455,7 @@ class RobotExperiment:
             "l2d_stats": dict(self._l2d.stats) if self._l2d is not None else {},
             "config": cfg.to_json(),
         }
-        _atomic_write_text(self.out / "run_info.json", json.dumps(extra, indent=1, default=float))
+        atomic_write_text(self.out / "run_info.json", json.dumps(extra, indent=1, default=float))
         try:
             self.plot()
         except ImportError as exc:  # matplotlib missing: outputs without the figure
@@ -538,11 +516,8 @@ class RobotExperiment:
         axes[2].set_xlabel("step t")
         axes[2].legend(fontsize=8)
         fig.tight_layout()
-        path = self.out / "trajectories.png"
-        tmp = path.with_name(".trajectories.tmp.png")
-        fig.savefig(tmp, dpi=110)
+        path = atomic_write(self.out / "trajectories.png", lambda fh: fig.savefig(fh, format="png", dpi=110))
         plt.close(fig)
-        os.replace(tmp, path)
         return path
 
 

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from .._durable import fsync_dir, fsync_tree
 from ..l2d.errors import InvalidArgumentError, ModelLoadError
 from ..l2d.hf import _layer_kv
 from .pairs import PreferencePair
@@ -337,18 +338,6 @@ def _dpo_round_shared(
     )
 
 
-def _fsync_tree(root: Path) -> None:
-    for dirpath, _dirs, files in os.walk(root):
-        for f in files:
-            with open(Path(dirpath) / f, "rb") as fh:
-                os.fsync(fh.fileno())
-    fd = os.open(root, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def save_adapter(backend: Any, directory: str | os.PathLike[str], metadata: dict[str, Any]) -> Path:
     """Write the LoRA adapter of ``backend.model`` to ``directory`` atomically.
 
@@ -369,7 +358,7 @@ def save_adapter(backend: Any, directory: str | os.PathLike[str], metadata: dict
         meta = {"format": "instructmpc.adapter/1", "base_model": getattr(backend, "identifier", None), **metadata}
         with open(tmp / ADAPTER_META, "w", encoding="utf-8") as fh:
             json.dump(meta, fh, indent=2, default=float)
-        _fsync_tree(tmp)
+        fsync_tree(tmp)
         if target.exists():  # replace: move the old one aside first (rename is atomic per step)
             old = target.parent / f".{target.name}.old-{uuid.uuid4().hex[:8]}"
             os.rename(target, old)
@@ -377,11 +366,7 @@ def save_adapter(backend: Any, directory: str | os.PathLike[str], metadata: dict
             shutil.rmtree(old, ignore_errors=True)
         else:
             os.rename(tmp, target)
-        fd = os.open(target.parent, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+        fsync_dir(target.parent)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

@@ -7,21 +7,11 @@ import os
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
+from .._durable import fsync_dir
 from ..l2d.errors import InvalidArgumentError
 from .pairs import PreferencePair
 
 __all__ = ["PreferenceStore"]
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:  # pragma: no cover - e.g. platforms without directory fds
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 class PreferenceStore:
@@ -42,7 +32,7 @@ class PreferenceStore:
             self._load()
         else:
             self.path.touch()
-            _fsync_dir(self.path.parent)
+            fsync_dir(self.path.parent)
 
     def _load(self) -> None:
         data = self.path.read_bytes()

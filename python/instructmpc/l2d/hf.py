@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .._durable import fsync_tree
 from .errors import InvalidArgumentError, ModelLoadError, ScoringError
 
 __all__ = [
@@ -69,13 +70,6 @@ def _strip_quantization(model: Any) -> None:
         del model.config.quantization_config
 
 
-def _fsync_tree(root: Path) -> None:
-    for dirpath, _dirs, files in os.walk(root):
-        for f in files:
-            with open(Path(dirpath) / f, "rb") as fh:
-                os.fsync(fh.fileno())
-
-
 def _convert_bundled(gguf: Path, target: Path) -> None:
     """Convert the GGUF once to safetensors under ``target`` (atomic: temp dir + rename)."""
     from transformers import AutoModelForCausalLM, AutoTokenizer
@@ -88,7 +82,7 @@ def _convert_bundled(gguf: Path, target: Path) -> None:
         _strip_quantization(model)
         model.save_pretrained(str(tmp))
         tok.save_pretrained(str(tmp))
-        _fsync_tree(tmp)
+        fsync_tree(tmp)
         try:
             os.rename(tmp, target)
         except OSError:

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .._durable import atomic_savez
 from .errors import InvalidArgumentError, ScenarioError
 
 __all__ = ["ScenarioLibrary", "as_trajectories"]
@@ -176,13 +177,7 @@ class ScenarioLibrary:
                 "format": "instructmpc.ScenarioLibrary/1",
             }
         )
-        tmp = p.with_name(f".{p.name}.tmp-{os.getpid()}")
-        with open(tmp, "wb") as fh:
-            np.savez(fh, trajectories=self.trajectories, counts=self.counts, header=np.array(header))
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, p)
-        return p
+        return atomic_savez(p, trajectories=self.trajectories, counts=self.counts, header=np.array(header))
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> ScenarioLibrary:
