@@ -38,8 +38,6 @@ pub struct LqMpc {
     pub(crate) ft_rm: Vec<f64>,
     /// `S^{-1} B'` (m x n).
     pub(crate) sinv_bt_rm: Vec<f64>,
-    /// `G_j`, j < horizon, each m x n, stacked.
-    pub(crate) gains_rm: Vec<f64>,
     /// `[G_0 G_1 ... G_{k-1}]` (m x k n, row-major): the feed-forward term is one dot product
     /// per input with the contiguous prediction row `w_hat[t]` (k n).
     pub(crate) gcat_rm: Vec<f64>,
@@ -68,21 +66,19 @@ impl LqMpc {
         let f = &a - &b * &k;
         let h = symmetrize(&(&b * &sinv_bt));
         let ft = f.transpose();
-        let mut gains_rm = Vec::with_capacity(horizon * m * n);
+        let kn = horizon * n;
+        let mut gcat_rm = vec![0.0; m * kn];
         let mut ftp_rm = Vec::with_capacity(horizon * n * n);
         let mut ftj_p = p.clone();
-        for _ in 0..horizon {
-            gains_rm.extend(to_row_major(&(&sinv_bt * &ftj_p)));
-            ftp_rm.extend(to_row_major(&ftj_p));
-            ftj_p = &ft * &ftj_p;
-        }
-        let mut gcat_rm = vec![0.0; m * horizon * n];
         for j in 0..horizon {
+            let g = &sinv_bt * &ftj_p; // G_j, m x n: block j of every row of gcat
             for i in 0..m {
                 for c in 0..n {
-                    gcat_rm[i * horizon * n + j * n + c] = gains_rm[j * m * n + i * n + c];
+                    gcat_rm[i * kn + j * n + c] = g[(i, c)];
                 }
             }
+            ftp_rm.extend(to_row_major(&ftj_p));
+            ftj_p = &ft * &ftj_p;
         }
         Ok(LqMpc {
             gcat_rm,
@@ -98,7 +94,6 @@ impl LqMpc {
             k_rm: to_row_major(&k),
             ft_rm: to_row_major(&ft),
             sinv_bt_rm: to_row_major(&sinv_bt),
-            gains_rm,
             ftp_rm,
             a,
             b,
@@ -122,10 +117,10 @@ impl LqMpc {
         self.horizon
     }
 
-    /// Feed-forward gain `G_j` (m x n), row-major.
-    pub fn gain(&self, j: usize) -> &[f64] {
-        let sz = self.m * self.n;
-        &self.gains_rm[j * sz..(j + 1) * sz]
+    /// Feed-forward gain `G_j` (m x n), row-major (a copy of block j of the stacked gains).
+    pub fn gain(&self, j: usize) -> Vec<f64> {
+        let kn = self.horizon * self.n;
+        (0..self.m).flat_map(|i| self.gcat_rm[i * kn + j * self.n..i * kn + (j + 1) * self.n].iter().copied()).collect()
     }
 
     /// Writes `u = -K x - sum_{j<h} G_j w_hat_j` into `u`; `w_hat` is h x n row-major, h <= horizon.

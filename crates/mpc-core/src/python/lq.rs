@@ -127,7 +127,7 @@ impl PyLqMpc {
     #[getter]
     fn gains<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray3<f64>> {
         let (k, m, n) = (self.inner.horizon(), self.inner.m(), self.inner.n());
-        let data: Vec<f64> = (0..k).flat_map(|j| self.inner.gain(j).to_vec()).collect();
+        let data: Vec<f64> = (0..k).flat_map(|j| self.inner.gain(j)).collect();
         arr3(py, data, k, m, n)
     }
 
