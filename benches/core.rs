@@ -7,7 +7,11 @@ use nalgebra::{DMatrix, DVector};
 use std::hint::black_box;
 
 fn robot() -> (DMatrix<f64>, DMatrix<f64>, DMatrix<f64>, DMatrix<f64>) {
-    let a = DMatrix::from_row_slice(4, 4, &[1., 0., 0.2, 0., 0., 1., 0., 0.2, 0., 0., 1., 0., 0., 0., 0., 1.]);
+    let a = DMatrix::from_row_slice(
+        4,
+        4,
+        &[1., 0., 0.2, 0., 0., 1., 0., 0.2, 0., 0., 1., 0., 0., 0., 0., 1.],
+    );
     let b = DMatrix::from_row_slice(4, 2, &[0., 0., 0., 0., 0.2, 0., 0., 0.2]);
     let q = DMatrix::from_diagonal(&DVector::from_vec(vec![1., 1., 0., 0.]));
     (a, b, q, DMatrix::identity(2, 2) * 1e-2)
@@ -31,19 +35,27 @@ fn random_system(n: usize, m: usize) -> (DMatrix<f64>, DMatrix<f64>, DMatrix<f64
 
 fn benches(c: &mut Criterion) {
     let (a, b, q, r) = robot();
-    c.bench_function("dare_4x4_robot", |bch| bch.iter(|| solve_dare(black_box(&a), &b, &q, &r).unwrap()));
+    c.bench_function("dare_4x4_robot", |bch| {
+        bch.iter(|| solve_dare(black_box(&a), &b, &q, &r).unwrap())
+    });
     let (a30, b30, q30, r30) = random_system(30, 10);
-    c.bench_function("dare_30x30", |bch| bch.iter(|| solve_dare(black_box(&a30), &b30, &q30, &r30).unwrap()));
+    c.bench_function("dare_30x30", |bch| {
+        bch.iter(|| solve_dare(black_box(&a30), &b30, &q30, &r30).unwrap())
+    });
 
     let mpc = LqMpc::new(a, b, q, r, 10).unwrap();
     let x = [0.1, -0.2, 0.3, 0.0];
     let w_hat = noise(10 * 4, 3);
-    c.bench_function("act_k10", |bch| bch.iter(|| mpc.act(black_box(&x), &w_hat, 10).unwrap()));
+    c.bench_function("act_k10", |bch| {
+        bch.iter(|| mpc.act(black_box(&x), &w_hat, 10).unwrap())
+    });
 
     let steps = 240;
     let w = noise(steps * 4, 4);
     let w_hat = noise(steps * 10 * 4, 5);
-    c.bench_function("rollout_robot_T240_k10", |bch| bch.iter(|| mpc.rollout(black_box(&[0.0; 4]), &w, &w_hat, steps).unwrap()));
+    c.bench_function("rollout_robot_T240_k10", |bch| {
+        bch.iter(|| mpc.rollout(black_box(&[0.0; 4]), &w, &w_hat, steps).unwrap())
+    });
 }
 
 criterion_group!(core, benches);

@@ -23,7 +23,9 @@
 
 use crate::error::{check_finite, MpcError, Result};
 use clarabel::algebra::CscMatrix;
-use clarabel::solver::{DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
+use clarabel::solver::{
+    DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
+};
 
 /// Rows per step in the inequality block: -u, u, -g, g, -e, -x, x.
 const INEQ_PER_STEP: usize = 7;
@@ -52,11 +54,31 @@ pub struct BatteryParams {
 }
 
 impl BatteryParams {
-    pub fn new(horizon: i64, capacity_kwh: f64, max_power_kw: f64, dt_h: f64, efficiency: f64, spill_penalty: f64, regularization: f64) -> Result<Self> {
+    pub fn new(
+        horizon: i64,
+        capacity_kwh: f64,
+        max_power_kw: f64,
+        dt_h: f64,
+        efficiency: f64,
+        spill_penalty: f64,
+        regularization: f64,
+    ) -> Result<Self> {
         if horizon < 1 {
-            return Err(MpcError::InvalidHorizon { arg: "horizon".into(), value: horizon });
+            return Err(MpcError::InvalidHorizon {
+                arg: "horizon".into(),
+                value: horizon,
+            });
         }
-        let p = BatteryParams { horizon: horizon as usize, capacity_kwh, max_power_kw, dt_h, efficiency, spill_penalty, regularization, max_iter: 200 };
+        let p = BatteryParams {
+            horizon: horizon as usize,
+            capacity_kwh,
+            max_power_kw,
+            dt_h,
+            efficiency,
+            spill_penalty,
+            regularization,
+            max_iter: 200,
+        };
         p.validate()?;
         Ok(p)
     }
@@ -70,17 +92,26 @@ impl BatteryParams {
             }
         }
         if self.horizon < 1 {
-            return Err(MpcError::InvalidHorizon { arg: "horizon".into(), value: self.horizon as i64 });
+            return Err(MpcError::InvalidHorizon {
+                arg: "horizon".into(),
+                value: self.horizon as i64,
+            });
         }
         positive("capacity_kwh", self.capacity_kwh)?;
         positive("max_power_kw", self.max_power_kw)?;
         positive("dt_h", self.dt_h)?;
         positive("regularization", self.regularization)?;
         if !(self.efficiency.is_finite() && self.efficiency > 0.0 && self.efficiency <= 1.0) {
-            return Err(MpcError::param("efficiency", format!("must lie in (0, 1], got {}", self.efficiency)));
+            return Err(MpcError::param(
+                "efficiency",
+                format!("must lie in (0, 1], got {}", self.efficiency),
+            ));
         }
         if !(self.spill_penalty.is_finite() && self.spill_penalty >= 0.0) {
-            return Err(MpcError::param("spill_penalty", format!("must be finite and >= 0, got {}", self.spill_penalty)));
+            return Err(MpcError::param(
+                "spill_penalty",
+                format!("must be finite and >= 0, got {}", self.spill_penalty),
+            ));
         }
         if self.max_iter < 1 {
             return Err(MpcError::param("max_iter", "must be >= 1"));
@@ -226,7 +257,14 @@ impl BatteryMpc {
         fill_q(&params, &vec![1.0; h], &mut q);
         fill_b(0.5, &vec![0.0; h], &mut b);
         let solver = build_solver(&params, &q, &b)?;
-        Ok(BatteryMpc { params, solver, q, b, previous: None, dirty: false })
+        Ok(BatteryMpc {
+            params,
+            solver,
+            q,
+            b,
+            previous: None,
+            dirty: false,
+        })
     }
 
     pub fn params(&self) -> &BatteryParams {
@@ -254,10 +292,16 @@ impl BatteryMpc {
             return Err(MpcError::param("soc", format!("must lie in [0, 1], got {soc}")));
         }
         if w_hat.len() != h {
-            return Err(MpcError::shape("w_hat", format!("has length {}, expected the horizon {h}", w_hat.len())));
+            return Err(MpcError::shape(
+                "w_hat",
+                format!("has length {}, expected the horizon {h}", w_hat.len()),
+            ));
         }
         if prices.len() != h {
-            return Err(MpcError::shape("prices", format!("has length {}, expected the horizon {h}", prices.len())));
+            return Err(MpcError::shape(
+                "prices",
+                format!("has length {}, expected the horizon {h}", prices.len()),
+            ));
         }
         check_finite("w_hat", w_hat)?;
         check_finite("prices", prices)?;
@@ -283,9 +327,19 @@ impl BatteryMpc {
         self.solver.solve();
         let sol = &self.solver.solution;
         let status = sol.status;
-        let ok = matches!(status, SolverStatus::Solved | SolverStatus::AlmostSolved) && sol.x.iter().all(|v| v.is_finite());
+        let ok =
+            matches!(status, SolverStatus::Solved | SolverStatus::AlmostSolved) && sol.x.iter().all(|v| v.is_finite());
         let plan = if ok {
-            self.extract(soc, w_hat, prices, if status == SolverStatus::Solved { PlanStatus::Solved } else { PlanStatus::AlmostSolved })
+            self.extract(
+                soc,
+                w_hat,
+                prices,
+                if status == SolverStatus::Solved {
+                    PlanStatus::Solved
+                } else {
+                    PlanStatus::AlmostSolved
+                },
+            )
         } else {
             self.dirty = true;
             self.fallback(soc, w_hat, prices)
@@ -314,7 +368,16 @@ impl BatteryMpc {
             x.push(z[base + 3].clamp(0.0, 1.0));
         }
         let cost = plan_cost(&self.params, &u, &g, &e, prices);
-        BatteryPlan { u, soc: x, grid_serve: g, spill: e, cost, status, solver_status: String::new(), iterations: 0 }
+        BatteryPlan {
+            u,
+            soc: x,
+            grid_serve: g,
+            spill: e,
+            cost,
+            status,
+            solver_status: String::new(),
+            iterations: 0,
+        }
     }
 
     /// The safe fallback: previous u shifted (else 0), completed by the model rollout.
@@ -328,14 +391,24 @@ impl BatteryMpc {
             }
             _ => (vec![0.0; h], PlanStatus::FallbackZero),
         };
-        let u: Vec<f64> = u.into_iter().map(|v| if v.is_finite() { v.clamp(0.0, 1.0) } else { 0.0 }).collect();
+        let u: Vec<f64> = u
+            .into_iter()
+            .map(|v| if v.is_finite() { v.clamp(0.0, 1.0) } else { 0.0 })
+            .collect();
         complete_plan(&self.params, soc, &u, w_hat, prices, status)
     }
 }
 
 /// A feasible plan for given u: each step, serve the part of a deficit that would take the SoC
 /// below 0 from the grid and spill what would take it above 1.
-pub fn complete_plan(params: &BatteryParams, soc: f64, u: &[f64], w_hat: &[f64], prices: &[f64], status: PlanStatus) -> BatteryPlan {
+pub fn complete_plan(
+    params: &BatteryParams,
+    soc: f64,
+    u: &[f64],
+    w_hat: &[f64],
+    prices: &[f64],
+    status: PlanStatus,
+) -> BatteryPlan {
     let ke = params.kappa() * params.efficiency;
     let h = u.len();
     let mut x = Vec::with_capacity(h + 1);
@@ -358,14 +431,25 @@ pub fn complete_plan(params: &BatteryParams, soc: f64, u: &[f64], w_hat: &[f64],
         x.push(s);
     }
     let cost = plan_cost(params, u, &g, &e, prices);
-    BatteryPlan { u: u.to_vec(), soc: x, grid_serve: g, spill: e, cost, status, solver_status: String::new(), iterations: 0 }
+    BatteryPlan {
+        u: u.to_vec(),
+        soc: x,
+        grid_serve: g,
+        spill: e,
+        cost,
+        status,
+        solver_status: String::new(),
+        iterations: 0,
+    }
 }
 
 /// The objective Σ c_τ (P_max Δt u_τ + E_cap g_τ) + λ e_τ + ρ u_τ².
 pub fn plan_cost(params: &BatteryParams, u: &[f64], g: &[f64], e: &[f64], prices: &[f64]) -> f64 {
     let mut c = 0.0;
     for tau in 0..u.len() {
-        c += prices[tau] * (params.max_power_kw * params.dt_h * u[tau] + params.capacity_kwh * g[tau]) + params.spill_penalty * e[tau] + params.regularization * u[tau] * u[tau];
+        c += prices[tau] * (params.max_power_kw * params.dt_h * u[tau] + params.capacity_kwh * g[tau])
+            + params.spill_penalty * e[tau]
+            + params.regularization * u[tau] * u[tau];
     }
     c
 }
@@ -394,8 +478,13 @@ fn build_solver(params: &BatteryParams, q: &[f64], b: &[f64]) -> Result<DefaultS
     let h = params.horizon;
     let a = constraint_matrix(h, params.kappa() * params.efficiency);
     let p = cost_matrix(h, params.regularization);
-    let cones = [SupportedConeT::ZeroConeT(h), SupportedConeT::NonnegativeConeT(INEQ_PER_STEP * h)];
-    DefaultSolver::new(&p, q, &a, b, &cones, settings(params.max_iter)).map_err(|e| MpcError::Solver { status: format!("setup failed: {e}") })
+    let cones = [
+        SupportedConeT::ZeroConeT(h),
+        SupportedConeT::NonnegativeConeT(INEQ_PER_STEP * h),
+    ];
+    DefaultSolver::new(&p, q, &a, b, &cones, settings(params.max_iter)).map_err(|e| MpcError::Solver {
+        status: format!("setup failed: {e}"),
+    })
 }
 
 #[cfg(test)]
@@ -438,7 +527,11 @@ mod tests {
                 let ke = prm.kappa() * prm.efficiency;
                 for t in 0..h {
                     let next = p.soc[t] + ke * p.u[t] + w[t] + p.grid_serve[t] - p.spill[t];
-                    assert!((next - p.soc[t + 1]).abs() < 1e-6, "dynamics residual {}", next - p.soc[t + 1]);
+                    assert!(
+                        (next - p.soc[t + 1]).abs() < 1e-6,
+                        "dynamics residual {}",
+                        next - p.soc[t + 1]
+                    );
                     assert!(p.grid_serve[t] <= (-w[t]).max(0.0) + 1e-12);
                 }
                 let zero = complete_plan(&prm, soc, &vec![0.0; h], &w, &c, PlanStatus::FallbackZero);
@@ -469,12 +562,30 @@ mod tests {
 
     #[test]
     fn bad_inputs_are_typed_errors() {
-        assert!(matches!(BatteryParams::new(0, 1.0, 1.0, 1.0, 0.9, 0.0, 1e-3), Err(MpcError::InvalidHorizon { .. })));
-        assert!(matches!(BatteryParams::new(3, 0.0, 1.0, 1.0, 0.9, 0.0, 1e-3), Err(MpcError::InvalidParameter { .. })));
-        assert!(matches!(BatteryParams::new(3, 1.0, 1.0, 1.0, 1.1, 0.0, 1e-3), Err(MpcError::InvalidParameter { .. })));
+        assert!(matches!(
+            BatteryParams::new(0, 1.0, 1.0, 1.0, 0.9, 0.0, 1e-3),
+            Err(MpcError::InvalidHorizon { .. })
+        ));
+        assert!(matches!(
+            BatteryParams::new(3, 0.0, 1.0, 1.0, 0.9, 0.0, 1e-3),
+            Err(MpcError::InvalidParameter { .. })
+        ));
+        assert!(matches!(
+            BatteryParams::new(3, 1.0, 1.0, 1.0, 1.1, 0.0, 1e-3),
+            Err(MpcError::InvalidParameter { .. })
+        ));
         let mut mpc = BatteryMpc::new(params(3)).unwrap();
-        assert!(matches!(mpc.solve(1.5, &[0.0; 3], &[1.0; 3]), Err(MpcError::InvalidParameter { .. })));
-        assert!(matches!(mpc.solve(0.5, &[0.0; 2], &[1.0; 3]), Err(MpcError::Shape { .. })));
-        assert!(matches!(mpc.solve(0.5, &[0.0; 3], &[1.0, f64::NAN, 1.0]), Err(MpcError::NonFinite { .. })));
+        assert!(matches!(
+            mpc.solve(1.5, &[0.0; 3], &[1.0; 3]),
+            Err(MpcError::InvalidParameter { .. })
+        ));
+        assert!(matches!(
+            mpc.solve(0.5, &[0.0; 2], &[1.0; 3]),
+            Err(MpcError::Shape { .. })
+        ));
+        assert!(matches!(
+            mpc.solve(0.5, &[0.0; 3], &[1.0, f64::NAN, 1.0]),
+            Err(MpcError::NonFinite { .. })
+        ));
     }
 }

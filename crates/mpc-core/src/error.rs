@@ -32,11 +32,19 @@ pub enum MpcError {
 
     /// The DARE has no stabilizing solution (or the one found failed verification).
     #[error("no stabilizing DARE solution: {msg} (relative residual {residual:.3e}, spectral radius of A-BK {spectral_radius:.6})")]
-    NotStabilizable { msg: String, residual: f64, spectral_radius: f64 },
+    NotStabilizable {
+        msg: String,
+        residual: f64,
+        spectral_radius: f64,
+    },
 
     /// An iterative method stopped before meeting its tolerance.
     #[error("{method} did not converge after {iterations} iterations (relative change {change:.3e})")]
-    NoConvergence { method: String, iterations: usize, change: f64 },
+    NoConvergence {
+        method: String,
+        iterations: usize,
+        change: f64,
+    },
 
     /// The QP solver reported a failure; the caller received the documented fallback.
     #[error("QP solver failed with status {status}")]
@@ -51,10 +59,16 @@ pub type Result<T> = std::result::Result<T, MpcError>;
 
 impl MpcError {
     pub(crate) fn shape(arg: &str, msg: impl Into<String>) -> Self {
-        MpcError::Shape { arg: arg.to_string(), msg: msg.into() }
+        MpcError::Shape {
+            arg: arg.to_string(),
+            msg: msg.into(),
+        }
     }
     pub(crate) fn param(arg: &str, msg: impl Into<String>) -> Self {
-        MpcError::InvalidParameter { arg: arg.to_string(), msg: msg.into() }
+        MpcError::InvalidParameter {
+            arg: arg.to_string(),
+            msg: msg.into(),
+        }
     }
 }
 
@@ -63,14 +77,20 @@ pub fn check_result(what: &str, values: &[f64]) -> Result<()> {
     if values.iter().fold(true, |ok, v| ok & v.is_finite()) {
         Ok(())
     } else {
-        Err(MpcError::Overflow { arg: what.to_string(), msg: "overflowed to inf/NaN: the inputs are too large in magnitude".into() })
+        Err(MpcError::Overflow {
+            arg: what.to_string(),
+            msg: "overflowed to inf/NaN: the inputs are too large in magnitude".into(),
+        })
     }
 }
 
 /// As [`check_finite`] for a slice that starts at flat index `offset` of the argument `arg`.
 pub fn check_finite_at(arg: &str, values: &[f64], offset: usize) -> Result<()> {
     check_finite(arg, values).map_err(|err| match err {
-        MpcError::NonFinite { arg, index } => MpcError::NonFinite { arg, index: index + offset },
+        MpcError::NonFinite { arg, index } => MpcError::NonFinite {
+            arg,
+            index: index + offset,
+        },
         other => other,
     })
 }
@@ -82,5 +102,8 @@ pub fn check_finite(arg: &str, values: &[f64]) -> Result<()> {
         return Ok(());
     }
     let index = values.iter().position(|v| !v.is_finite()).unwrap_or(0);
-    Err(MpcError::NonFinite { arg: arg.to_string(), index })
+    Err(MpcError::NonFinite {
+        arg: arg.to_string(),
+        index,
+    })
 }

@@ -36,7 +36,14 @@ fn quad<const N: usize>(m: &[[f64; N]; N], x: &[f64; N]) -> f64 {
     s
 }
 
-fn episode<const N: usize, const M: usize>(mpc: &LqMpc, x0: &[f64], w: &[f64], w_hat: &[f64], steps: usize, record: bool) -> (f64, Option<Rollout>) {
+fn episode<const N: usize, const M: usize>(
+    mpc: &LqMpc,
+    x0: &[f64],
+    w: &[f64],
+    w_hat: &[f64],
+    steps: usize,
+    record: bool,
+) -> (f64, Option<Rollout>) {
     let k = mpc.horizon;
     let kn = k * N;
     let a: [[f64; N]; N] = rows(&mpc.a_rm);
@@ -82,7 +89,14 @@ fn episode<const N: usize, const M: usize>(mpc: &LqMpc, x0: &[f64], w: &[f64], w
 
 /// The episode through the specialised kernel, or `None` when (n, m) is not one of the
 /// compiled sizes. Inputs are assumed checked (lengths as in `LqMpc::rollout`).
-pub(crate) fn fixed_episode(mpc: &LqMpc, x0: &[f64], w: &[f64], w_hat: &[f64], steps: usize, record: bool) -> Option<(f64, Option<Rollout>)> {
+pub(crate) fn fixed_episode(
+    mpc: &LqMpc,
+    x0: &[f64],
+    w: &[f64],
+    w_hat: &[f64],
+    steps: usize,
+    record: bool,
+) -> Option<(f64, Option<Rollout>)> {
     macro_rules! sizes {
         ($(($n:literal, $m:literal)),*) => {
             match (mpc.n, mpc.m) {
@@ -91,7 +105,25 @@ pub(crate) fn fixed_episode(mpc: &LqMpc, x0: &[f64], w: &[f64], w_hat: &[f64], s
             }
         };
     }
-    sizes!((1, 1), (2, 1), (2, 2), (3, 1), (3, 2), (3, 3), (4, 1), (4, 2), (4, 3), (4, 4), (5, 1), (5, 2), (6, 1), (6, 2), (6, 3), (8, 2), (8, 4))
+    sizes!(
+        (1, 1),
+        (2, 1),
+        (2, 2),
+        (3, 1),
+        (3, 2),
+        (3, 3),
+        (4, 1),
+        (4, 2),
+        (4, 3),
+        (4, 4),
+        (5, 1),
+        (5, 2),
+        (6, 1),
+        (6, 2),
+        (6, 3),
+        (8, 2),
+        (8, 4)
+    )
 }
 
 #[cfg(test)]
@@ -100,11 +132,28 @@ mod tests {
     use crate::test_util::noise;
     use nalgebra::DMatrix;
 
-
     /// Every compiled size gives the generic loop's trajectory, to rounding.
     #[test]
     fn specialised_sizes_match_the_generic_loop() {
-        let sizes = [(1, 1), (2, 1), (2, 2), (3, 1), (3, 2), (3, 3), (4, 1), (4, 2), (4, 3), (4, 4), (5, 1), (5, 2), (6, 1), (6, 2), (6, 3), (8, 2), (8, 4)];
+        let sizes = [
+            (1, 1),
+            (2, 1),
+            (2, 2),
+            (3, 1),
+            (3, 2),
+            (3, 3),
+            (4, 1),
+            (4, 2),
+            (4, 3),
+            (4, 4),
+            (5, 1),
+            (5, 2),
+            (6, 1),
+            (6, 2),
+            (6, 3),
+            (8, 2),
+            (8, 4),
+        ];
         for (i, &(n, m)) in sizes.iter().enumerate() {
             let seed = 10 * i as u64;
             let a = DMatrix::from_row_slice(n, n, &noise(n * n, seed)) * (0.9 / (n as f64).sqrt());
@@ -120,11 +169,34 @@ mod tests {
             let (fixed_cost, fixed) = fixed_episode(&mpc, &x0, &w, &w_hat, steps, true).expect("compiled size");
             let (generic_cost, generic) = mpc.rollout_generic(&x0, &w, &w_hat, steps, true);
             let (fixed, generic) = (fixed.unwrap(), generic.unwrap());
-            assert!((fixed_cost - generic_cost).abs() <= 1e-12 * generic_cost.abs().max(1.0), "n={n} m={m}");
-            for (u, v) in fixed.states.iter().zip(&generic.states).chain(fixed.inputs.iter().zip(&generic.inputs)) {
+            assert!(
+                (fixed_cost - generic_cost).abs() <= 1e-12 * generic_cost.abs().max(1.0),
+                "n={n} m={m}"
+            );
+            for (u, v) in fixed
+                .states
+                .iter()
+                .zip(&generic.states)
+                .chain(fixed.inputs.iter().zip(&generic.inputs))
+            {
                 assert!((u - v).abs() <= 1e-12 * v.abs().max(1.0), "n={n} m={m}: {u} vs {v}");
             }
         }
-        assert!(fixed_episode(&LqMpc::new(DMatrix::identity(7, 7) * 0.5, DMatrix::identity(7, 7), DMatrix::identity(7, 7), DMatrix::identity(7, 7), 2).unwrap(), &[0.0; 7], &[], &[], 0, false).is_none());
+        assert!(fixed_episode(
+            &LqMpc::new(
+                DMatrix::identity(7, 7) * 0.5,
+                DMatrix::identity(7, 7),
+                DMatrix::identity(7, 7),
+                DMatrix::identity(7, 7),
+                2
+            )
+            .unwrap(),
+            &[0.0; 7],
+            &[],
+            &[],
+            0,
+            false
+        )
+        .is_none());
     }
 }

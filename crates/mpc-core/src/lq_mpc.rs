@@ -49,10 +49,16 @@ impl LqMpc {
     /// Solves the DARE and precomputes all gains. `horizon` is k >= 1.
     pub fn new(a: DMatrix<f64>, b: DMatrix<f64>, q: DMatrix<f64>, r: DMatrix<f64>, horizon: i64) -> Result<Self> {
         if horizon < 1 {
-            return Err(MpcError::InvalidHorizon { arg: "horizon".into(), value: horizon });
+            return Err(MpcError::InvalidHorizon {
+                arg: "horizon".into(),
+                value: horizon,
+            });
         }
         if horizon > 1_000_000 {
-            return Err(MpcError::param("horizon", format!("{horizon} is unreasonably large (max 1000000)")));
+            return Err(MpcError::param(
+                "horizon",
+                format!("{horizon} is unreasonably large (max 1000000)"),
+            ));
         }
         let horizon = horizon as usize;
         let p = solve_dare(&a, &b, &q, &r)?;
@@ -60,7 +66,10 @@ impl LqMpc {
         let q = symmetrize(&q);
         let r = symmetrize(&r);
         let s = symmetrize(&(&r + b.transpose() * &p * &b));
-        let chol = s.clone().cholesky().ok_or_else(|| MpcError::NotPositiveDefinite { arg: "R + B'PB".into(), msg: "not positive definite".into() })?;
+        let chol = s.clone().cholesky().ok_or_else(|| MpcError::NotPositiveDefinite {
+            arg: "R + B'PB".into(),
+            msg: "not positive definite".into(),
+        })?;
         let sinv_bt = chol.solve(&b.transpose());
         let k = &sinv_bt * &p * &a;
         let f = &a - &b * &k;
@@ -120,7 +129,13 @@ impl LqMpc {
     /// Feed-forward gain `G_j` (m x n), row-major (a copy of block j of the stacked gains).
     pub fn gain(&self, j: usize) -> Vec<f64> {
         let kn = self.horizon * self.n;
-        (0..self.m).flat_map(|i| self.gcat_rm[i * kn + j * self.n..i * kn + (j + 1) * self.n].iter().copied()).collect()
+        (0..self.m)
+            .flat_map(|i| {
+                self.gcat_rm[i * kn + j * self.n..i * kn + (j + 1) * self.n]
+                    .iter()
+                    .copied()
+            })
+            .collect()
     }
 
     /// Writes `u = -K x - sum_{j<h} G_j w_hat_j` into `u`; `w_hat` is h x n row-major, h <= horizon.
@@ -139,13 +154,22 @@ impl LqMpc {
     /// The MPC input at state `x` (n,) with predictions `w_hat` (h x n row-major, 0 <= h <= k).
     pub fn act(&self, x: &[f64], w_hat: &[f64], h: usize) -> Result<Vec<f64>> {
         if x.len() != self.n {
-            return Err(MpcError::shape("x", format!("expected length {}, got {}", self.n, x.len())));
+            return Err(MpcError::shape(
+                "x",
+                format!("expected length {}, got {}", self.n, x.len()),
+            ));
         }
         if h > self.horizon {
-            return Err(MpcError::shape("w_hat", format!("has {h} rows, more than the horizon {}", self.horizon)));
+            return Err(MpcError::shape(
+                "w_hat",
+                format!("has {h} rows, more than the horizon {}", self.horizon),
+            ));
         }
         if w_hat.len() != h * self.n {
-            return Err(MpcError::shape("w_hat", format!("expected {h}x{} values, got {}", self.n, w_hat.len())));
+            return Err(MpcError::shape(
+                "w_hat",
+                format!("expected {h}x{} values, got {}", self.n, w_hat.len()),
+            ));
         }
         check_finite("x", x)?;
         check_finite("w_hat", w_hat)?;
@@ -163,14 +187,24 @@ mod tests {
     #[test]
     fn rejects_bad_horizon() {
         let one = DMatrix::from_element(1, 1, 1.0);
-        assert!(matches!(LqMpc::new(one.clone(), one.clone(), one.clone(), one, 0), Err(MpcError::InvalidHorizon { .. })));
+        assert!(matches!(
+            LqMpc::new(one.clone(), one.clone(), one.clone(), one, 0),
+            Err(MpcError::InvalidHorizon { .. })
+        ));
     }
 
     #[test]
     fn scalar_act_matches_hand_computation() {
         // n = m = 1, k = 2: u = -K x - G0 w0 - G1 w1 with G_j = b f^j p / s.
         let (a, b, q, r) = (1.2, 0.5, 1.0, 0.1);
-        let mpc = LqMpc::new(DMatrix::from_element(1, 1, a), DMatrix::from_element(1, 1, b), DMatrix::from_element(1, 1, q), DMatrix::from_element(1, 1, r), 2).unwrap();
+        let mpc = LqMpc::new(
+            DMatrix::from_element(1, 1, a),
+            DMatrix::from_element(1, 1, b),
+            DMatrix::from_element(1, 1, q),
+            DMatrix::from_element(1, 1, r),
+            2,
+        )
+        .unwrap();
         let p = mpc.p[(0, 0)];
         let s = r + b * b * p;
         let k = b * p * a / s;

@@ -19,21 +19,40 @@ const MAX_ITER: usize = 200;
 pub fn validate_lq(a: &DMatrix<f64>, b: &DMatrix<f64>, q: &DMatrix<f64>, r: &DMatrix<f64>) -> Result<(usize, usize)> {
     let n = a.nrows();
     if n == 0 || a.ncols() != n {
-        return Err(MpcError::shape("A", format!("must be square and non-empty, got {}x{}", a.nrows(), a.ncols())));
+        return Err(MpcError::shape(
+            "A",
+            format!("must be square and non-empty, got {}x{}", a.nrows(), a.ncols()),
+        ));
     }
     if b.nrows() != n || b.ncols() == 0 {
-        return Err(MpcError::shape("B", format!("must be {n}xm with m >= 1 (A is {n}x{n}), got {}x{}", b.nrows(), b.ncols())));
+        return Err(MpcError::shape(
+            "B",
+            format!(
+                "must be {n}xm with m >= 1 (A is {n}x{n}), got {}x{}",
+                b.nrows(),
+                b.ncols()
+            ),
+        ));
     }
     let m = b.ncols();
     if q.nrows() != n || q.ncols() != n {
-        return Err(MpcError::shape("Q", format!("must be {n}x{n}, got {}x{}", q.nrows(), q.ncols())));
+        return Err(MpcError::shape(
+            "Q",
+            format!("must be {n}x{n}, got {}x{}", q.nrows(), q.ncols()),
+        ));
     }
     if r.nrows() != m || r.ncols() != m {
-        return Err(MpcError::shape("R", format!("must be {m}x{m} (B has {m} columns), got {}x{}", r.nrows(), r.ncols())));
+        return Err(MpcError::shape(
+            "R",
+            format!("must be {m}x{m} (B has {m} columns), got {}x{}", r.nrows(), r.ncols()),
+        ));
     }
     for (name, mat) in [("A", a), ("B", b), ("Q", q), ("R", r)] {
         if let Some(index) = mat.transpose().iter().position(|v| !v.is_finite()) {
-            return Err(MpcError::NonFinite { arg: name.to_string(), index });
+            return Err(MpcError::NonFinite {
+                arg: name.to_string(),
+                index,
+            });
         }
     }
     for (name, mat) in [("Q", q), ("R", r)] {
@@ -49,15 +68,24 @@ pub fn validate_lq(a: &DMatrix<f64>, b: &DMatrix<f64>, q: &DMatrix<f64>, r: &DMa
     let qs = symmetrize(q);
     for (name, mat) in [("Q", &qs), ("R", &rs)] {
         if !mat.iter().all(|v| v.is_finite()) {
-            return Err(MpcError::Overflow { arg: name.into(), msg: "entries too large in magnitude (overflow)".into() });
+            return Err(MpcError::Overflow {
+                arg: name.into(),
+                msg: "entries too large in magnitude (overflow)".into(),
+            });
         }
     }
     if rs.clone().cholesky().is_none() {
-        return Err(MpcError::NotPositiveDefinite { arg: "R".into(), msg: "must be positive definite".into() });
+        return Err(MpcError::NotPositiveDefinite {
+            arg: "R".into(),
+            msg: "must be positive definite".into(),
+        });
     }
     // try_new bounds the iterations: `symmetric_eigenvalues()` may loop forever on bad input.
     let min_eig = nalgebra::linalg::SymmetricEigen::try_new(qs.clone(), 1e-14, 10_000)
-        .ok_or_else(|| MpcError::NotPositiveDefinite { arg: "Q".into(), msg: "eigenvalue iteration failed".into() })?
+        .ok_or_else(|| MpcError::NotPositiveDefinite {
+            arg: "Q".into(),
+            msg: "eigenvalue iteration failed".into(),
+        })?
         .eigenvalues
         .min();
     if min_eig < -1e-10 * qs.amax().max(1.0) {
@@ -71,7 +99,13 @@ pub fn validate_lq(a: &DMatrix<f64>, b: &DMatrix<f64>, q: &DMatrix<f64>, r: &DMa
 
 /// Relative residual of the DARE at `p` and the gain `K = (R + B'PB)^{-1} B'PA`
 /// (None when `R + B'PB` is not positive definite).
-pub fn dare_residual(a: &DMatrix<f64>, b: &DMatrix<f64>, q: &DMatrix<f64>, r: &DMatrix<f64>, p: &DMatrix<f64>) -> Option<(f64, DMatrix<f64>)> {
+pub fn dare_residual(
+    a: &DMatrix<f64>,
+    b: &DMatrix<f64>,
+    q: &DMatrix<f64>,
+    r: &DMatrix<f64>,
+    p: &DMatrix<f64>,
+) -> Option<(f64, DMatrix<f64>)> {
     let s = symmetrize(&(r + b.transpose() * p * b));
     let chol = s.cholesky()?;
     let k = chol.solve(&(b.transpose() * p * a));
@@ -101,8 +135,16 @@ fn stein_doubling(m: &DMatrix<f64>, c: &DMatrix<f64>) -> DMatrix<f64> {
 /// A few Newton (Kleinman-Hewer) steps in correction form, `P += Delta` with
 /// `Delta - F'Delta F = Res(P)`: doubling alone loses digits on ill-conditioned problems
 /// (cond(P) ~ 1e8), Newton restores them. A step is kept only if it lowers the residual.
-fn newton_refine(a: &DMatrix<f64>, b: &DMatrix<f64>, q: &DMatrix<f64>, r: &DMatrix<f64>, mut p: DMatrix<f64>) -> DMatrix<f64> {
-    let Some((mut res_norm, _)) = dare_residual(a, b, q, r, &p) else { return p };
+fn newton_refine(
+    a: &DMatrix<f64>,
+    b: &DMatrix<f64>,
+    q: &DMatrix<f64>,
+    r: &DMatrix<f64>,
+    mut p: DMatrix<f64>,
+) -> DMatrix<f64> {
+    let Some((mut res_norm, _)) = dare_residual(a, b, q, r, &p) else {
+        return p;
+    };
     for _ in 0..4 {
         if !(res_norm > 1e-15) {
             break;
@@ -133,19 +175,32 @@ pub fn solve_dare(a: &DMatrix<f64>, b: &DMatrix<f64>, q: &DMatrix<f64>, r: &DMat
     let mut gk = symmetrize(&(b * r_chol.solve(&b.transpose())));
     let mut hk = symmetrize(q);
     let eye = DMatrix::<f64>::identity(n, n);
-    let not_stab = |msg: &str| MpcError::NotStabilizable { msg: msg.to_string(), residual: f64::INFINITY, spectral_radius: f64::NAN };
+    let not_stab = |msg: &str| MpcError::NotStabilizable {
+        msg: msg.to_string(),
+        residual: f64::INFINITY,
+        spectral_radius: f64::NAN,
+    };
     let mut converged = false;
     let mut change = f64::INFINITY;
     for _ in 0..MAX_ITER {
         let w = &eye + &gk * &hk;
         let lu = w.lu();
-        let x1 = lu.solve(&ak).ok_or_else(|| not_stab("doubling step hit a singular I + GH"))?;
-        let x2 = lu.solve(&gk).ok_or_else(|| not_stab("doubling step hit a singular I + GH"))?;
+        let x1 = lu
+            .solve(&ak)
+            .ok_or_else(|| not_stab("doubling step hit a singular I + GH"))?;
+        let x2 = lu
+            .solve(&gk)
+            .ok_or_else(|| not_stab("doubling step hit a singular I + GH"))?;
         let h_next = symmetrize(&(&hk + ak.transpose() * &hk * &x1));
         let g_next = symmetrize(&(&gk + &ak * &x2 * ak.transpose()));
         let a_next = &ak * &x1;
-        if !(h_next.iter().all(|v| v.is_finite()) && g_next.iter().all(|v| v.is_finite()) && a_next.iter().all(|v| v.is_finite())) {
-            return Err(not_stab("doubling iteration diverged (an uncontrollable or undetectable mode on or outside the unit circle)"));
+        if !(h_next.iter().all(|v| v.is_finite())
+            && g_next.iter().all(|v| v.is_finite())
+            && a_next.iter().all(|v| v.is_finite()))
+        {
+            return Err(not_stab(
+                "doubling iteration diverged (an uncontrollable or undetectable mode on or outside the unit circle)",
+            ));
         }
         let denom = h_next.norm().max(f64::MIN_POSITIVE);
         change = (&h_next - &hk).norm() / denom;
@@ -159,7 +214,8 @@ pub fn solve_dare(a: &DMatrix<f64>, b: &DMatrix<f64>, q: &DMatrix<f64>, r: &DMat
         }
     }
     let p = newton_refine(a, b, q, r, hk);
-    let (residual, k) = dare_residual(a, b, q, r, &p).ok_or_else(|| not_stab("R + B'PB is not positive definite at the computed P"))?;
+    let (residual, k) =
+        dare_residual(a, b, q, r, &p).ok_or_else(|| not_stab("R + B'PB is not positive definite at the computed P"))?;
     let rho = spectral_radius(&(a - b * &k)).unwrap_or(f64::NAN);
     if !(rho < 1.0) {
         return Err(MpcError::NotStabilizable {
@@ -170,9 +226,17 @@ pub fn solve_dare(a: &DMatrix<f64>, b: &DMatrix<f64>, q: &DMatrix<f64>, r: &DMat
     }
     if !(residual <= RESIDUAL_TOL) {
         if !converged {
-            return Err(MpcError::NoConvergence { method: "structured doubling (DARE)".into(), iterations: MAX_ITER, change });
+            return Err(MpcError::NoConvergence {
+                method: "structured doubling (DARE)".into(),
+                iterations: MAX_ITER,
+                change,
+            });
         }
-        return Err(MpcError::NotStabilizable { msg: "residual above tolerance".into(), residual, spectral_radius: rho });
+        return Err(MpcError::NotStabilizable {
+            msg: "residual above tolerance".into(),
+            residual,
+            spectral_radius: rho,
+        });
     }
     Ok(p)
 }
@@ -182,7 +246,11 @@ mod tests {
     use super::*;
 
     fn robot() -> (DMatrix<f64>, DMatrix<f64>, DMatrix<f64>, DMatrix<f64>) {
-        let a = DMatrix::from_row_slice(4, 4, &[1., 0., 0.2, 0., 0., 1., 0., 0.2, 0., 0., 1., 0., 0., 0., 0., 1.]);
+        let a = DMatrix::from_row_slice(
+            4,
+            4,
+            &[1., 0., 0.2, 0., 0., 1., 0., 0.2, 0., 0., 1., 0., 0., 0., 0., 1.],
+        );
         let b = DMatrix::from_row_slice(4, 2, &[0., 0., 0., 0., 0.2, 0., 0., 0.2]);
         let q = DMatrix::from_diagonal(&nalgebra::DVector::from_vec(vec![1., 1., 0., 0.]));
         let r = DMatrix::identity(2, 2) * 1e-2;
@@ -193,7 +261,13 @@ mod tests {
     fn scalar_dare_matches_closed_form() {
         // n = m = 1: p = a^2 p - a^2 b^2 p^2 / (r + b^2 p) + q has the positive root below.
         let (a, b, q, r) = (1.5_f64, 0.7_f64, 2.0_f64, 0.3_f64);
-        let p = solve_dare(&DMatrix::from_element(1, 1, a), &DMatrix::from_element(1, 1, b), &DMatrix::from_element(1, 1, q), &DMatrix::from_element(1, 1, r)).unwrap()[(0, 0)];
+        let p = solve_dare(
+            &DMatrix::from_element(1, 1, a),
+            &DMatrix::from_element(1, 1, b),
+            &DMatrix::from_element(1, 1, q),
+            &DMatrix::from_element(1, 1, r),
+        )
+        .unwrap()[(0, 0)];
         // Multiply through by (r + b^2 p): b^2 p^2 + (r - a^2 r - q b^2) p - q r = 0.
         let (qa, qb, qc) = (b * b, r - a * a * r - q * b * b, -q * r);
         let root = (-qb + (qb * qb - 4.0 * qa * qc).sqrt()) / (2.0 * qa);
@@ -223,13 +297,22 @@ mod tests {
         let (a, b, q, r) = robot();
         let mut rbad = r.clone();
         rbad[(0, 0)] = -1.0;
-        assert!(matches!(solve_dare(&a, &b, &q, &rbad), Err(MpcError::NotPositiveDefinite { .. })));
+        assert!(matches!(
+            solve_dare(&a, &b, &q, &rbad),
+            Err(MpcError::NotPositiveDefinite { .. })
+        ));
         let mut qbad = q.clone();
         qbad[(0, 1)] = 0.5;
-        assert!(matches!(solve_dare(&a, &b, &qbad, &r), Err(MpcError::NotPositiveDefinite { .. })));
+        assert!(matches!(
+            solve_dare(&a, &b, &qbad, &r),
+            Err(MpcError::NotPositiveDefinite { .. })
+        ));
         let mut anan = a.clone();
         anan[(1, 1)] = f64::NAN;
         assert!(matches!(solve_dare(&anan, &b, &q, &r), Err(MpcError::NonFinite { .. })));
-        assert!(matches!(solve_dare(&a, &DMatrix::zeros(3, 2), &q, &r), Err(MpcError::Shape { .. })));
+        assert!(matches!(
+            solve_dare(&a, &DMatrix::zeros(3, 2), &q, &r),
+            Err(MpcError::Shape { .. })
+        ));
     }
 }

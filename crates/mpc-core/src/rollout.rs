@@ -7,8 +7,8 @@
 use rayon::prelude::*;
 
 use crate::error::{check_finite, check_finite_at, check_result, MpcError, Result};
-use crate::linalg::{gemv_acc, quad_form};
 use crate::fixed_kernel::fixed_episode;
+use crate::linalg::{gemv_acc, quad_form};
 use crate::lq_mpc::LqMpc;
 
 /// One closed-loop episode.
@@ -31,13 +31,19 @@ impl LqMpc {
             return Err(MpcError::shape("x0", format!("expected length {n}, got {}", x0.len())));
         }
         if w.len() != steps * n {
-            return Err(MpcError::shape("w", format!("expected {steps}x{n} values, got {}", w.len())));
+            return Err(MpcError::shape(
+                "w",
+                format!("expected {steps}x{n} values, got {}", w.len()),
+            ));
         }
         check_finite("x0", x0)?;
         check_finite("w", w)?;
         if let Some(w_hat) = w_hat {
             if w_hat.len() != steps * k * n {
-                return Err(MpcError::shape("w_hat", format!("expected {steps}x{k}x{n} values, got {}", w_hat.len())));
+                return Err(MpcError::shape(
+                    "w_hat",
+                    format!("expected {steps}x{k}x{n} values, got {}", w_hat.len()),
+                ));
             }
             check_finite("w_hat", w_hat)?;
         }
@@ -53,7 +59,10 @@ impl LqMpc {
     /// Runs the closed loop for `steps` = T steps.
     pub fn rollout(&self, x0: &[f64], w: &[f64], w_hat: &[f64], steps: usize) -> Result<Rollout> {
         self.check_episode(x0, w, Some(w_hat), steps)?;
-        let r = self.rollout_unchecked(x0, w, w_hat, steps, true).1.expect("record=true");
+        let r = self
+            .rollout_unchecked(x0, w, w_hat, steps, true)
+            .1
+            .expect("record=true");
         check_result("rollout", &r.states)?;
         check_result("rollout", &r.inputs)?;
         check_result("rollout", &r.stage_costs)?;
@@ -62,7 +71,14 @@ impl LqMpc {
     }
 
     /// The episode loop; returns the total cost and, when `record`, the full trajectory.
-    fn rollout_unchecked(&self, x0: &[f64], w: &[f64], w_hat: &[f64], steps: usize, record: bool) -> (f64, Option<Rollout>) {
+    fn rollout_unchecked(
+        &self,
+        x0: &[f64],
+        w: &[f64],
+        w_hat: &[f64],
+        steps: usize,
+        record: bool,
+    ) -> (f64, Option<Rollout>) {
         if let Some(out) = fixed_episode(self, x0, w, w_hat, steps, record) {
             return out;
         }
@@ -70,7 +86,14 @@ impl LqMpc {
     }
 
     /// The episode loop for any (n, m).
-    pub(crate) fn rollout_generic(&self, x0: &[f64], w: &[f64], w_hat: &[f64], steps: usize, record: bool) -> (f64, Option<Rollout>) {
+    pub(crate) fn rollout_generic(
+        &self,
+        x0: &[f64],
+        w: &[f64],
+        w_hat: &[f64],
+        steps: usize,
+        record: bool,
+    ) -> (f64, Option<Rollout>) {
         let (n, m, k) = (self.n, self.m, self.horizon);
         let mut x = x0.to_vec();
         let mut x_next = vec![0.0; n];
@@ -111,16 +134,33 @@ impl LqMpc {
     /// Total costs of `episodes` independent episodes, run in parallel on the rayon pool
     /// (`threads` = Some(t) uses a pool of t threads). Layouts: x0 (E x n), w (E x T x n),
     /// w_hat (E x T x k x n).
-    pub fn rollout_batch(&self, x0: &[f64], w: &[f64], w_hat: &[f64], episodes: usize, steps: usize, threads: Option<usize>) -> Result<Vec<f64>> {
+    pub fn rollout_batch(
+        &self,
+        x0: &[f64],
+        w: &[f64],
+        w_hat: &[f64],
+        episodes: usize,
+        steps: usize,
+        threads: Option<usize>,
+    ) -> Result<Vec<f64>> {
         let (n, k) = (self.n, self.horizon);
         if x0.len() != episodes * n {
-            return Err(MpcError::shape("x0", format!("expected {episodes}x{n} values, got {}", x0.len())));
+            return Err(MpcError::shape(
+                "x0",
+                format!("expected {episodes}x{n} values, got {}", x0.len()),
+            ));
         }
         if w.len() != episodes * steps * n {
-            return Err(MpcError::shape("w", format!("expected {episodes}x{steps}x{n} values, got {}", w.len())));
+            return Err(MpcError::shape(
+                "w",
+                format!("expected {episodes}x{steps}x{n} values, got {}", w.len()),
+            ));
         }
         if w_hat.len() != episodes * steps * k * n {
-            return Err(MpcError::shape("w_hat", format!("expected {episodes}x{steps}x{k}x{n} values, got {}", w_hat.len())));
+            return Err(MpcError::shape(
+                "w_hat",
+                format!("expected {episodes}x{steps}x{k}x{n} values, got {}", w_hat.len()),
+            ));
         }
         // Each episode checks its own slices inside the parallel map: a serial scan of a large
         // batch (w_hat is E*T*k*n values) would cap the speed-up of the threads.
@@ -140,9 +180,17 @@ impl LqMpc {
         };
         let costs = match threads {
             None => run(),
-            Some(t) if t == 0 || t > 1024 => return Err(MpcError::param("threads", format!("must be between 1 and 1024, got {t}"))),
+            Some(t) if t == 0 || t > 1024 => {
+                return Err(MpcError::param(
+                    "threads",
+                    format!("must be between 1 and 1024, got {t}"),
+                ))
+            }
             Some(t) => {
-                let pool = rayon::ThreadPoolBuilder::new().num_threads(t).build().map_err(|e| MpcError::Internal(format!("thread pool: {e}")))?;
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(t)
+                    .build()
+                    .map_err(|e| MpcError::Internal(format!("thread pool: {e}")))?;
                 pool.install(run)
             }
         }?;
@@ -193,10 +241,16 @@ impl LqMpc {
     pub fn regret_terms(&self, w: &[f64], w_hat: &[f64], steps: usize) -> Result<Vec<f64>> {
         let (n, k) = (self.n, self.horizon);
         if w.len() != steps * n {
-            return Err(MpcError::shape("w", format!("expected {steps}x{n} values, got {}", w.len())));
+            return Err(MpcError::shape(
+                "w",
+                format!("expected {steps}x{n} values, got {}", w.len()),
+            ));
         }
         if w_hat.len() != steps * k * n {
-            return Err(MpcError::shape("w_hat", format!("expected {steps}x{k}x{n} values, got {}", w_hat.len())));
+            return Err(MpcError::shape(
+                "w_hat",
+                format!("expected {steps}x{k}x{n} values, got {}", w_hat.len()),
+            ));
         }
         check_finite("w", w)?;
         check_finite("w_hat", w_hat)?;
@@ -207,7 +261,12 @@ impl LqMpc {
             psi.copy_from_slice(&v[t * n..(t + 1) * n]);
             for j in 0..self.used(t, steps) {
                 let base = (t * k + j) * n;
-                gemv_acc(&mut psi, &self.ftp_rm[j * n * n..(j + 1) * n * n], &w_hat[base..base + n], -1.0);
+                gemv_acc(
+                    &mut psi,
+                    &self.ftp_rm[j * n * n..(j + 1) * n * n],
+                    &w_hat[base..base + n],
+                    -1.0,
+                );
             }
             out.push(quad_form(&self.h_rm, &psi));
         }
@@ -221,8 +280,6 @@ mod tests {
     use super::*;
     use crate::test_util::{noise, robot};
 
-
-
     #[test]
     fn cost_gap_identity_holds() {
         let mpc = robot(5);
@@ -233,7 +290,12 @@ mod tests {
         let r = mpc.rollout(&x0, &w, &w_hat, steps).unwrap();
         let j_star = mpc.optimal_cost(&x0, &w, steps).unwrap();
         let gap: f64 = mpc.regret_terms(&w, &w_hat, steps).unwrap().iter().sum();
-        assert!(((r.total_cost - j_star) - gap).abs() <= 1e-9 * r.total_cost, "{} vs {}", r.total_cost - j_star, gap);
+        assert!(
+            ((r.total_cost - j_star) - gap).abs() <= 1e-9 * r.total_cost,
+            "{} vs {}",
+            r.total_cost - j_star,
+            gap
+        );
         assert_eq!(r.states.len(), (steps + 1) * 4);
     }
 
@@ -264,7 +326,12 @@ mod tests {
         let costs = mpc.rollout_batch(&x0, &w, &w_hat, episodes, steps, Some(2)).unwrap();
         for e in 0..episodes {
             let single = mpc
-                .rollout(&x0[e * 4..(e + 1) * 4], &w[e * steps * 4..(e + 1) * steps * 4], &w_hat[e * steps * 16..(e + 1) * steps * 16], steps)
+                .rollout(
+                    &x0[e * 4..(e + 1) * 4],
+                    &w[e * steps * 4..(e + 1) * steps * 4],
+                    &w_hat[e * steps * 16..(e + 1) * steps * 16],
+                    steps,
+                )
                 .unwrap();
             assert_eq!(single.total_cost, costs[e]);
         }

@@ -6,7 +6,11 @@ use crate::lq_mpc::LqMpc;
 
 /// The robot-tracking plant (A, B, Q, R of the paper) with MPC horizon `k`.
 pub fn robot(k: i64) -> LqMpc {
-    let a = DMatrix::from_row_slice(4, 4, &[1., 0., 0.2, 0., 0., 1., 0., 0.2, 0., 0., 1., 0., 0., 0., 0., 1.]);
+    let a = DMatrix::from_row_slice(
+        4,
+        4,
+        &[1., 0., 0.2, 0., 0., 1., 0., 0.2, 0., 0., 1., 0., 0., 0., 0., 1.],
+    );
     let b = DMatrix::from_row_slice(4, 2, &[0., 0., 0., 0., 0.2, 0., 0., 0.2]);
     let q = DMatrix::from_diagonal(&DVector::from_vec(vec![1., 1., 0., 0.]));
     LqMpc::new(a, b, q, DMatrix::identity(2, 2) * 1e-2, k).unwrap()

@@ -41,7 +41,10 @@ impl LossKind {
             "tailored" => Ok(LossKind::Tailored),
             "mse" => Ok(LossKind::Mse),
             "mae" => Ok(LossKind::Mae),
-            other => Err(MpcError::param("loss", format!("must be one of 'tailored', 'mse', 'mae', got {other:?}"))),
+            other => Err(MpcError::param(
+                "loss",
+                format!("must be one of 'tailored', 'mse', 'mae', got {other:?}"),
+            )),
         }
     }
 }
@@ -89,7 +92,10 @@ impl LqMpc {
     pub fn disturbance_sums(&self, w: &[f64], steps: usize) -> Result<Vec<f64>> {
         let n = self.n;
         if w.len() != steps * n {
-            return Err(MpcError::shape("w", format!("expected {steps}x{n} values, got {}", w.len())));
+            return Err(MpcError::shape(
+                "w",
+                format!("expected {steps}x{n} values, got {}", w.len()),
+            ));
         }
         check_finite("w", w)?;
         let mut v = vec![0.0; (steps + 1) * n];
@@ -105,7 +111,15 @@ impl LqMpc {
     /// Loss and its gradient with respect to the predictions, for one window:
     /// `w_window`, `w_hat` both h x n (h ≤ k) row-major. Writes `∇_ŵ L` (h x n) into `grad`.
     /// No checks (hot path; the public entry points check).
-    pub(crate) fn window_loss_grad(&self, kind: LossKind, w_window: &[f64], w_hat: &[f64], h: usize, grad: &mut [f64], scratch: &mut [f64]) -> f64 {
+    pub(crate) fn window_loss_grad(
+        &self,
+        kind: LossKind,
+        w_window: &[f64],
+        w_hat: &[f64],
+        h: usize,
+        grad: &mut [f64],
+        scratch: &mut [f64],
+    ) -> f64 {
         let n = self.n;
         match kind {
             LossKind::Tailored => {
@@ -175,20 +189,39 @@ impl LqMpc {
     /// The loss `L(θ)` of one window and its gradient with respect to `θ` (p x k x n), for
     /// context features `phi` (p) and revealed disturbances `w_window` (h x n, 1 ≤ h ≤ k).
     /// Returns `(loss, grad)`; grad rows j ≥ h are zero.
-    pub fn loss_grad_theta(&self, kind: LossKind, w_window: &[f64], h: usize, phi: &[f64], theta: &[f64]) -> Result<(f64, Vec<f64>)> {
+    pub fn loss_grad_theta(
+        &self,
+        kind: LossKind,
+        w_window: &[f64],
+        h: usize,
+        phi: &[f64],
+        theta: &[f64],
+    ) -> Result<(f64, Vec<f64>)> {
         let (n, k) = (self.n, self.horizon);
         let p = phi.len();
         if h == 0 || h > k {
-            return Err(MpcError::shape("w_window", format!("must have 1..={k} rows (the horizon), got {h}")));
+            return Err(MpcError::shape(
+                "w_window",
+                format!("must have 1..={k} rows (the horizon), got {h}"),
+            ));
         }
         if w_window.len() != h * n {
-            return Err(MpcError::shape("w_window", format!("expected {h}x{n} values, got {}", w_window.len())));
+            return Err(MpcError::shape(
+                "w_window",
+                format!("expected {h}x{n} values, got {}", w_window.len()),
+            ));
         }
         if p == 0 {
             return Err(MpcError::shape("phi", "must have at least one feature"));
         }
         if theta.len() != p * k * n {
-            return Err(MpcError::shape("theta", format!("expected {p}x{k}x{n} values (features x horizon x n), got {}", theta.len())));
+            return Err(MpcError::shape(
+                "theta",
+                format!(
+                    "expected {p}x{k}x{n} values (features x horizon x n), got {}",
+                    theta.len()
+                ),
+            ));
         }
         check_finite("w_window", w_window)?;
         check_finite("phi", phi)?;
@@ -208,31 +241,58 @@ impl LqMpc {
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn check_online(&self, w: &[f64], phi: &[f64], p: usize, steps: usize, theta0: &[f64], radius: f64, grad_bound: f64) -> Result<()> {
+    fn check_online(
+        &self,
+        w: &[f64],
+        phi: &[f64],
+        p: usize,
+        steps: usize,
+        theta0: &[f64],
+        radius: f64,
+        grad_bound: f64,
+    ) -> Result<()> {
         let (n, k) = (self.n, self.horizon);
         if p == 0 {
             return Err(MpcError::shape("phi", "must have at least one feature"));
         }
         if w.len() != steps * n {
-            return Err(MpcError::shape("w", format!("expected {steps}x{n} values, got {}", w.len())));
+            return Err(MpcError::shape(
+                "w",
+                format!("expected {steps}x{n} values, got {}", w.len()),
+            ));
         }
         if phi.len() != steps * p {
-            return Err(MpcError::shape("phi", format!("expected {steps}x{p} values, got {}", phi.len())));
+            return Err(MpcError::shape(
+                "phi",
+                format!("expected {steps}x{p} values, got {}", phi.len()),
+            ));
         }
         if theta0.len() != p * k * n {
-            return Err(MpcError::shape("theta0", format!("expected {p}x{k}x{n} values, got {}", theta0.len())));
+            return Err(MpcError::shape(
+                "theta0",
+                format!("expected {p}x{k}x{n} values, got {}", theta0.len()),
+            ));
         }
         if !(radius.is_finite() && radius > 0.0) {
-            return Err(MpcError::param("radius", format!("must be finite and > 0, got {radius}")));
+            return Err(MpcError::param(
+                "radius",
+                format!("must be finite and > 0, got {radius}"),
+            ));
         }
         if !(grad_bound.is_finite() && grad_bound > 0.0) {
-            return Err(MpcError::param("grad_bound", format!("must be finite and > 0, got {grad_bound}")));
+            return Err(MpcError::param(
+                "grad_bound",
+                format!("must be finite and > 0, got {grad_bound}"),
+            ));
         }
         check_finite("w", w)?;
         check_finite("phi", phi)?;
         check_finite("theta0", theta0)?;
         if norm(theta0) > radius * (1.0 + 1e-12) {
-            return Err(MpcError::param("theta0", format!("norm {} is outside the parameter ball of radius {radius}", norm(theta0))));
+            return Err(MpcError::param(
+                "theta0",
+                format!("norm {} is outside the parameter ball of radius {radius}", norm(theta0)),
+            ));
         }
         Ok(())
     }
@@ -243,13 +303,33 @@ impl LqMpc {
     /// and `Π` the projection onto the ball `‖θ‖ ≤ radius`.
     /// Layouts: w (T x n), phi (T x p), theta0 (p x k x n).
     #[allow(clippy::too_many_arguments)]
-    pub fn online_delayed_ogd(&self, kind: LossKind, w: &[f64], phi: &[f64], p: usize, steps: usize, theta0: &[f64], radius: f64, grad_bound: f64) -> Result<OnlineRun> {
+    pub fn online_delayed_ogd(
+        &self,
+        kind: LossKind,
+        w: &[f64],
+        phi: &[f64],
+        p: usize,
+        steps: usize,
+        theta0: &[f64],
+        radius: f64,
+        grad_bound: f64,
+    ) -> Result<OnlineRun> {
         self.check_online(w, phi, p, steps, theta0, radius, grad_bound)?;
         Ok(self.online_unchecked(kind, w, phi, p, steps, theta0, radius, grad_bound))
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn online_unchecked(&self, kind: LossKind, w: &[f64], phi: &[f64], p: usize, steps: usize, theta0: &[f64], radius: f64, grad_bound: f64) -> OnlineRun {
+    fn online_unchecked(
+        &self,
+        kind: LossKind,
+        w: &[f64],
+        phi: &[f64],
+        p: usize,
+        steps: usize,
+        theta0: &[f64],
+        radius: f64,
+        grad_bound: f64,
+    ) -> OnlineRun {
         let (n, k) = (self.n, self.horizon);
         let kn = k * n;
         let diameter = 2.0 * radius;
@@ -266,7 +346,14 @@ impl LqMpc {
             // w_t is now revealed: the window of s = t − k + 1 is complete.
             if t + 1 >= k {
                 let s = t + 1 - k;
-                let loss = self.window_loss_grad(kind, &w[s * n..(s + k) * n], &w_hat[s * kn..(s + 1) * kn], k, &mut gw, &mut scratch);
+                let loss = self.window_loss_grad(
+                    kind,
+                    &w[s * n..(s + k) * n],
+                    &w_hat[s * kn..(s + 1) * kn],
+                    k,
+                    &mut gw,
+                    &mut scratch,
+                );
                 let phis = &phi[s * p..(s + 1) * p];
                 losses[s] = loss;
                 grad_norms[s] = norm(phis) * norm(&gw);
@@ -292,23 +379,53 @@ impl LqMpc {
                 continue;
             }
             let h = k.min(steps - s);
-            let loss = self.window_loss_grad(kind, &w[s * n..(s + h) * n], &w_hat[s * kn..s * kn + h * n], h, &mut gw, &mut scratch);
+            let loss = self.window_loss_grad(
+                kind,
+                &w[s * n..(s + h) * n],
+                &w_hat[s * kn..s * kn + h * n],
+                h,
+                &mut gw,
+                &mut scratch,
+            );
             losses[s] = loss;
             grad_norms[s] = norm(&phi[s * p..(s + 1) * p]) * norm(&gw[..h * n]);
         }
-        OnlineRun { w_hat, losses, grad_norms, theta_final: theta }
+        OnlineRun {
+            w_hat,
+            losses,
+            grad_norms,
+            theta_final: theta,
+        }
     }
 
     /// `online_delayed_ogd` on E independent episodes in parallel (rayon; `threads` as in
     /// `rollout_batch`). Layouts: w (E x T x n), phi (E x T x p); theta0 is shared.
     #[allow(clippy::too_many_arguments)]
-    pub fn online_delayed_ogd_batch(&self, kind: LossKind, w: &[f64], phi: &[f64], p: usize, episodes: usize, steps: usize, theta0: &[f64], radius: f64, grad_bound: f64, threads: Option<usize>) -> Result<Vec<OnlineRun>> {
+    pub fn online_delayed_ogd_batch(
+        &self,
+        kind: LossKind,
+        w: &[f64],
+        phi: &[f64],
+        p: usize,
+        episodes: usize,
+        steps: usize,
+        theta0: &[f64],
+        radius: f64,
+        grad_bound: f64,
+        threads: Option<usize>,
+    ) -> Result<Vec<OnlineRun>> {
         let n = self.n;
         if w.len() != episodes * steps * n {
-            return Err(MpcError::shape("w", format!("expected {episodes}x{steps}x{n} values, got {}", w.len())));
+            return Err(MpcError::shape(
+                "w",
+                format!("expected {episodes}x{steps}x{n} values, got {}", w.len()),
+            ));
         }
         if phi.len() != episodes * steps * p {
-            return Err(MpcError::shape("phi", format!("expected {episodes}x{steps}x{p} values, got {}", phi.len())));
+            return Err(MpcError::shape(
+                "phi",
+                format!("expected {episodes}x{steps}x{p} values, got {}", phi.len()),
+            ));
         }
         if episodes > 0 {
             self.check_online(&w[..steps * n], &phi[..steps * p], p, steps, theta0, radius, grad_bound)?;
@@ -329,7 +446,10 @@ impl LqMpc {
             None => Ok(run()),
             Some(0) => Err(MpcError::param("threads", "must be >= 1")),
             Some(t) => {
-                let pool = rayon::ThreadPoolBuilder::new().num_threads(t).build().map_err(|e| MpcError::Internal(format!("thread pool: {e}")))?;
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(t)
+                    .build()
+                    .map_err(|e| MpcError::Internal(format!("thread pool: {e}")))?;
                 Ok(pool.install(run))
             }
         }
@@ -343,7 +463,10 @@ impl LqMpc {
     pub fn tailored_loss_discrepancy(&self, w: &[f64], phi_norms: &[f64], steps: usize) -> Result<Vec<f64>> {
         let (n, k) = (self.n, self.horizon);
         if phi_norms.len() != steps {
-            return Err(MpcError::shape("phi_norms", format!("expected {steps} values, got {}", phi_norms.len())));
+            return Err(MpcError::shape(
+                "phi_norms",
+                format!("expected {steps} values, got {}", phi_norms.len()),
+            ));
         }
         check_finite("phi_norms", phi_norms)?;
         let v = self.disturbance_sums(w, steps)?;
@@ -381,7 +504,10 @@ impl LqMpc {
     pub fn tailored_window_loss(&self, w_window: &[f64], w_hat: &[f64], h: usize) -> Result<f64> {
         let n = self.n;
         if h > self.horizon || w_window.len() != h * n || w_hat.len() != h * n {
-            return Err(MpcError::shape("w_window", format!("w_window and w_hat must both be {h}x{n} with h <= {}", self.horizon)));
+            return Err(MpcError::shape(
+                "w_window",
+                format!("w_window and w_hat must both be {h}x{n} with h <= {}", self.horizon),
+            ));
         }
         let mut psi = vec![0.0; n];
         for j in 0..h {
@@ -396,8 +522,6 @@ impl LqMpc {
 mod tests {
     use super::*;
     use crate::test_util::{noise, robot};
-
-
 
     #[test]
     fn tailored_gradient_matches_finite_differences() {
@@ -418,7 +542,11 @@ mod tests {
                 let lp = mpc.loss_grad_theta(LossKind::Tailored, &ww, h, &phi, &tp).unwrap().0;
                 let lm = mpc.loss_grad_theta(LossKind::Tailored, &ww, h, &phi, &tm).unwrap().0;
                 let fd = (lp - lm) / (2.0 * eps);
-                assert!((fd - grad[i]).abs() <= 1e-6 * (1.0 + fd.abs()), "i={i} h={h}: fd {fd} vs {}", grad[i]);
+                assert!(
+                    (fd - grad[i]).abs() <= 1e-6 * (1.0 + fd.abs()),
+                    "i={i} h={h}: fd {fd} vs {}",
+                    grad[i]
+                );
             }
             assert!(loss >= 0.0);
         }
@@ -446,14 +574,25 @@ mod tests {
         let phi = vec![1.0; steps * p];
         let theta0 = vec![0.0; p * k * 4];
         for kind in [LossKind::Tailored, LossKind::Mse, LossKind::Mae] {
-            let run = mpc.online_delayed_ogd(kind, &w, &phi, p, steps, &theta0, 0.5, 1.0).unwrap();
+            let run = mpc
+                .online_delayed_ogd(kind, &w, &phi, p, steps, &theta0, 0.5, 1.0)
+                .unwrap();
             assert!(norm(&run.theta_final) <= 0.5 + 1e-12);
             assert_eq!(run.w_hat.len(), steps * k * 4);
             assert!(run.losses.iter().all(|l| l.is_finite()));
         }
-        assert!(matches!(mpc.online_delayed_ogd(LossKind::Mse, &w, &phi, p, steps, &theta0, -1.0, 1.0), Err(MpcError::InvalidParameter { .. })));
-        assert!(matches!(mpc.online_delayed_ogd(LossKind::Mse, &w, &phi[1..], p, steps, &theta0, 1.0, 1.0), Err(MpcError::Shape { .. })));
-        assert!(matches!(LossKind::parse("huber"), Err(MpcError::InvalidParameter { .. })));
+        assert!(matches!(
+            mpc.online_delayed_ogd(LossKind::Mse, &w, &phi, p, steps, &theta0, -1.0, 1.0),
+            Err(MpcError::InvalidParameter { .. })
+        ));
+        assert!(matches!(
+            mpc.online_delayed_ogd(LossKind::Mse, &w, &phi[1..], p, steps, &theta0, 1.0, 1.0),
+            Err(MpcError::Shape { .. })
+        ));
+        assert!(matches!(
+            LossKind::parse("huber"),
+            Err(MpcError::InvalidParameter { .. })
+        ));
     }
 
     #[test]
@@ -467,13 +606,17 @@ mod tests {
         let phi: Vec<f64> = noise(steps * p, 22).iter().map(|v| v.abs()).collect();
         let (radius, gb) = (0.4, 2.0);
         for kind in [LossKind::Tailored, LossKind::Mse, LossKind::Mae] {
-            let run = mpc.online_delayed_ogd(kind, &w, &phi, p, steps, &vec![0.0; p * k * n], radius, gb).unwrap();
+            let run = mpc
+                .online_delayed_ogd(kind, &w, &phi, p, steps, &vec![0.0; p * k * n], radius, gb)
+                .unwrap();
             let mut thetas = vec![vec![0.0; p * k * n]];
             for t in 0..steps {
                 let mut th = thetas[t].clone();
                 if t + 1 >= k {
                     let s = t + 1 - k;
-                    let (_, g) = mpc.loss_grad_theta(kind, &w[s * n..(s + k) * n], k, &phi[s * p..(s + 1) * p], &thetas[s]).unwrap();
+                    let (_, g) = mpc
+                        .loss_grad_theta(kind, &w[s * n..(s + k) * n], k, &phi[s * p..(s + 1) * p], &thetas[s])
+                        .unwrap();
                     let eta = 2.0 * radius / (gb * (2.0 * (2.0 * k as f64 - 1.0) * (t + 1) as f64).sqrt());
                     th.iter_mut().zip(&g).for_each(|(a, b)| *a -= eta * b);
                     let nr = norm(&th);
@@ -488,7 +631,10 @@ mod tests {
                 let mut wh = vec![0.0; k * n];
                 mpc.predict_into(&phi[t * p..(t + 1) * p], &thetas[t], h, &mut wh);
                 for i in 0..k * n {
-                    assert!((wh[i] - run.w_hat[t * k * n + i]).abs() <= 1e-13, "{kind:?} t={t} i={i}");
+                    assert!(
+                        (wh[i] - run.w_hat[t * k * n + i]).abs() <= 1e-13,
+                        "{kind:?} t={t} i={i}"
+                    );
                 }
             }
             let last = &thetas[steps];
@@ -535,7 +681,11 @@ mod tests {
             sq += g.iter().map(|x| x * x).sum::<f64>();
         }
         let direct = norm(ph) * sq.sqrt();
-        assert!((direct - ld[t]).abs() <= 1e-10 * (1.0 + direct), "{direct} vs {}", ld[t]);
+        assert!(
+            (direct - ld[t]).abs() <= 1e-10 * (1.0 + direct),
+            "{direct} vs {}",
+            ld[t]
+        );
         assert_eq!(ld[steps - 1], 0.0);
     }
 }

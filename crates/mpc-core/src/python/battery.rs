@@ -42,7 +42,10 @@ impl PyBatteryPlan {
         self.status.starts_with("fallback")
     }
     fn __repr__(&self) -> String {
-        format!("BatteryPlan(cost={}, status={:?}, solver_status={:?})", self.cost, self.status, self.solver_status)
+        format!(
+            "BatteryPlan(cost={}, status={:?}, solver_status={:?})",
+            self.cost, self.status, self.solver_status
+        )
     }
 }
 
@@ -94,7 +97,10 @@ impl PyBatteryMpc {
             Some(o) => {
                 let v = int_arg(o, "max_iter")?;
                 if !(1..=100_000).contains(&v) {
-                    return Err(to_pyerr(py, MpcError::param("max_iter", format!("must lie in [1, 100000], got {v}"))));
+                    return Err(to_pyerr(
+                        py,
+                        MpcError::param("max_iter", format!("must lie in [1, 100000], got {v}")),
+                    ));
                 }
                 v as u32
             }
@@ -147,7 +153,13 @@ impl PyBatteryMpc {
     }
 
     /// Plan at SoC `soc` in [0, 1] with predictions `w_hat` (h,) (SoC units) and `prices` (h,).
-    fn solve(&mut self, py: Python<'_>, soc: &Bound<'_, PyAny>, w_hat: &Bound<'_, PyAny>, prices: &Bound<'_, PyAny>) -> PyResult<PyBatteryPlan> {
+    fn solve(
+        &mut self,
+        py: Python<'_>,
+        soc: &Bound<'_, PyAny>,
+        w_hat: &Bound<'_, PyAny>,
+        prices: &Bound<'_, PyAny>,
+    ) -> PyResult<PyBatteryPlan> {
         let h = self.inner.horizon();
         let soc = float_arg(soc, "soc")?;
         let w = Input::new(w_hat, "w_hat", 1)?;

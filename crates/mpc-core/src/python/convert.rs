@@ -62,7 +62,13 @@ where
 }
 
 pub fn shape_err(py: Python<'_>, arg: &str, msg: impl Into<String>) -> PyErr {
-    to_pyerr(py, MpcError::Shape { arg: arg.to_string(), msg: msg.into() })
+    to_pyerr(
+        py,
+        MpcError::Shape {
+            arg: arg.to_string(),
+            msg: msg.into(),
+        },
+    )
 }
 
 /// A float64 view of any array-like: float64 input is borrowed, anything real is converted.
@@ -78,7 +84,13 @@ pub fn readonly<'py>(obj: &Bound<'py, PyAny>, arg: &str) -> PyResult<PyReadonlyA
     let kind: String = arr.getattr("dtype")?.getattr("kind")?.extract()?;
     if !matches!(kind.as_str(), "b" | "i" | "u" | "f") {
         let dtype = arr.getattr("dtype")?.str()?.to_string();
-        return Err(to_pyerr(py, MpcError::InvalidParameter { arg: arg.to_string(), msg: format!("must hold real numbers, got dtype {dtype}") }));
+        return Err(to_pyerr(
+            py,
+            MpcError::InvalidParameter {
+                arg: arg.to_string(),
+                msg: format!("must hold real numbers, got dtype {dtype}"),
+            },
+        ));
     }
     let arr = arr.call_method1("astype", ("float64",))?;
     arr.extract::<PyReadonlyArrayDyn<'py, f64>>()
@@ -97,7 +109,11 @@ impl<'py> Input<'py> {
         let view = readonly(obj, arg)?;
         let shape = view.shape().to_vec();
         if shape.len() != ndim {
-            return Err(shape_err(obj.py(), arg, format!("must be {ndim}-dimensional, got shape {shape:?}")));
+            return Err(shape_err(
+                obj.py(),
+                arg,
+                format!("must be {ndim}-dimensional, got shape {shape:?}"),
+            ));
         }
         Ok(Input { view, shape })
     }
@@ -107,7 +123,14 @@ impl<'py> Input<'py> {
         for (axis, ((want, what), got)) in expected.iter().zip(&self.shape).enumerate() {
             if let Some(want) = want {
                 if want != got {
-                    return Err(shape_err(py, arg, format!("axis {axis} has length {got}, expected {want} ({what}); shape {:?}", self.shape)));
+                    return Err(shape_err(
+                        py,
+                        arg,
+                        format!(
+                            "axis {axis} has length {got}, expected {want} ({what}); shape {:?}",
+                            self.shape
+                        ),
+                    ));
                 }
             }
         }
@@ -129,11 +152,15 @@ pub fn vec1<'py>(py: Python<'py>, v: Vec<f64>) -> Bound<'py, PyArray1<f64>> {
 }
 
 pub fn mat2<'py>(py: Python<'py>, v: Vec<f64>, rows: usize, cols: usize) -> Bound<'py, PyArray2<f64>> {
-    Array2::from_shape_vec((rows, cols), v).expect("buffer length matches shape").into_pyarray(py)
+    Array2::from_shape_vec((rows, cols), v)
+        .expect("buffer length matches shape")
+        .into_pyarray(py)
 }
 
 pub fn arr3<'py>(py: Python<'py>, v: Vec<f64>, d0: usize, d1: usize, d2: usize) -> Bound<'py, PyArray3<f64>> {
-    Array3::from_shape_vec((d0, d1, d2), v).expect("buffer length matches shape").into_pyarray(py)
+    Array3::from_shape_vec((d0, d1, d2), v)
+        .expect("buffer length matches shape")
+        .into_pyarray(py)
 }
 
 pub fn dmatrix<'py>(py: Python<'py>, m: &nalgebra::DMatrix<f64>) -> Bound<'py, PyArray2<f64>> {
@@ -152,16 +179,32 @@ fn shown(obj: &Bound<'_, PyAny>) -> String {
 }
 
 fn bad_param(py: Python<'_>, arg: &str, msg: String) -> PyErr {
-    to_pyerr(py, MpcError::InvalidParameter { arg: arg.to_string(), msg })
+    to_pyerr(
+        py,
+        MpcError::InvalidParameter {
+            arg: arg.to_string(),
+            msg,
+        },
+    )
 }
 
 /// An integer argument: bools, floats and values outside the 64-bit range are
 /// `InvalidParameterError`s naming the argument.
 pub fn int_arg(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<i64> {
     if obj.is_instance_of::<pyo3::types::PyBool>() || obj.is_instance_of::<pyo3::types::PyFloat>() {
-        return Err(bad_param(obj.py(), arg, format!("must be an integer, got {}", shown(obj))));
+        return Err(bad_param(
+            obj.py(),
+            arg,
+            format!("must be an integer, got {}", shown(obj)),
+        ));
     }
-    obj.extract::<i64>().map_err(|_| bad_param(obj.py(), arg, format!("must be an integer in the 64-bit range, got {}", shown(obj))))
+    obj.extract::<i64>().map_err(|_| {
+        bad_param(
+            obj.py(),
+            arg,
+            format!("must be an integer in the 64-bit range, got {}", shown(obj)),
+        )
+    })
 }
 
 /// A real scalar argument (bools rejected), as f64.
@@ -169,14 +212,21 @@ pub fn float_arg(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<f64> {
     if obj.is_instance_of::<pyo3::types::PyBool>() {
         return Err(bad_param(obj.py(), arg, "must be a real number, got bool".into()));
     }
-    obj.extract::<f64>().map_err(|_| bad_param(obj.py(), arg, format!("must be a real number, got {}", shown(obj))))
+    obj.extract::<f64>()
+        .map_err(|_| bad_param(obj.py(), arg, format!("must be a real number, got {}", shown(obj))))
 }
 
 /// `threads`: None (the global rayon pool) or an integer in 1..=1024.
 pub fn threads_arg(obj: Option<&Bound<'_, PyAny>>) -> PyResult<Option<usize>> {
-    let Some(obj) = obj.filter(|o| !o.is_none()) else { return Ok(None) };
+    let Some(obj) = obj.filter(|o| !o.is_none()) else {
+        return Ok(None);
+    };
     match int_arg(obj, "threads")? {
         t @ 1..=1024 => Ok(Some(t as usize)),
-        t => Err(bad_param(obj.py(), "threads", format!("must be between 1 and 1024, got {t}"))),
+        t => Err(bad_param(
+            obj.py(),
+            "threads",
+            format!("must be between 1 and 1024, got {t}"),
+        )),
     }
 }

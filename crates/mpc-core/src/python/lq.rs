@@ -16,7 +16,13 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
 
 /// Stabilizing solution P (n, n) of the discrete algebraic Riccati equation.
 #[pyfunction]
-fn solve_dare<'py>(py: Python<'py>, A: &Bound<'py, PyAny>, B: &Bound<'py, PyAny>, Q: &Bound<'py, PyAny>, R: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray2<f64>>> {
+fn solve_dare<'py>(
+    py: Python<'py>,
+    A: &Bound<'py, PyAny>,
+    B: &Bound<'py, PyAny>,
+    Q: &Bound<'py, PyAny>,
+    R: &Bound<'py, PyAny>,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
     let (a, b, q, r) = (matrix(A, "A")?, matrix(B, "B")?, matrix(Q, "Q")?, matrix(R, "R")?);
     let p = detached(py, || crate::solve_dare(&a, &b, &q, &r))?;
     Ok(dmatrix(py, &p))
@@ -60,7 +66,15 @@ impl PyLqMpc {
     /// Reads `w_hat` (T, k, n) for a T-step episode.
     fn w_hat_input<'py>(&self, py: Python<'py>, w_hat: &Bound<'py, PyAny>, steps: usize) -> PyResult<Input<'py>> {
         let wh = Input::new(w_hat, "w_hat", 3)?;
-        wh.expect(py, "w_hat", &[(Some(steps), "T, the length of w"), (Some(self.inner.horizon()), "the horizon k"), (Some(self.n()), "state dimension n")])?;
+        wh.expect(
+            py,
+            "w_hat",
+            &[
+                (Some(steps), "T, the length of w"),
+                (Some(self.inner.horizon()), "the horizon k"),
+                (Some(self.n()), "state dimension n"),
+            ],
+        )?;
         Ok(wh)
     }
 }
@@ -68,7 +82,14 @@ impl PyLqMpc {
 #[pymethods]
 impl PyLqMpc {
     #[new]
-    fn new(py: Python<'_>, A: &Bound<'_, PyAny>, B: &Bound<'_, PyAny>, Q: &Bound<'_, PyAny>, R: &Bound<'_, PyAny>, horizon: &Bound<'_, PyAny>) -> PyResult<Self> {
+    fn new(
+        py: Python<'_>,
+        A: &Bound<'_, PyAny>,
+        B: &Bound<'_, PyAny>,
+        Q: &Bound<'_, PyAny>,
+        R: &Bound<'_, PyAny>,
+        horizon: &Bound<'_, PyAny>,
+    ) -> PyResult<Self> {
         let horizon = int_arg(horizon, "horizon")?;
         let (a, b, q, r) = (matrix(A, "A")?, matrix(B, "B")?, matrix(Q, "Q")?, matrix(R, "R")?);
         let inner = detached(py, move || LqMpc::new(a, b, q, r, horizon))?;
@@ -132,7 +153,12 @@ impl PyLqMpc {
     }
 
     #[pyo3(signature = (x, w_hat=None))]
-    fn act<'py>(&self, py: Python<'py>, x: &Bound<'py, PyAny>, w_hat: Option<&Bound<'py, PyAny>>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    fn act<'py>(
+        &self,
+        py: Python<'py>,
+        x: &Bound<'py, PyAny>,
+        w_hat: Option<&Bound<'py, PyAny>>,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let n = self.n();
         let x = Input::new(x, "x", 1)?;
         x.expect(py, "x", &[(Some(n), "state dimension n")])?;
@@ -150,7 +176,13 @@ impl PyLqMpc {
         Ok(vec1(py, u))
     }
 
-    fn rollout<'py>(&self, py: Python<'py>, x0: &Bound<'py, PyAny>, w: &Bound<'py, PyAny>, w_hat: &Bound<'py, PyAny>) -> PyResult<RolloutResult> {
+    fn rollout<'py>(
+        &self,
+        py: Python<'py>,
+        x0: &Bound<'py, PyAny>,
+        w: &Bound<'py, PyAny>,
+        w_hat: &Bound<'py, PyAny>,
+    ) -> PyResult<RolloutResult> {
         let (n, m) = (self.n(), self.inner.m());
         let x0 = Input::new(x0, "x0", 1)?;
         x0.expect(py, "x0", &[(Some(n), "state dimension n")])?;
@@ -168,19 +200,45 @@ impl PyLqMpc {
     }
 
     #[pyo3(signature = (x0, w, w_hat, threads=None))]
-    fn rollout_batch<'py>(&self, py: Python<'py>, x0: &Bound<'py, PyAny>, w: &Bound<'py, PyAny>, w_hat: &Bound<'py, PyAny>, threads: Option<&Bound<'py, PyAny>>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    fn rollout_batch<'py>(
+        &self,
+        py: Python<'py>,
+        x0: &Bound<'py, PyAny>,
+        w: &Bound<'py, PyAny>,
+        w_hat: &Bound<'py, PyAny>,
+        threads: Option<&Bound<'py, PyAny>>,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let threads = threads_arg(threads)?;
         let (n, k) = (self.n(), self.inner.horizon());
         let x0 = Input::new(x0, "x0", 2)?;
         x0.expect(py, "x0", &[(None, "episodes E"), (Some(n), "state dimension n")])?;
         let episodes = x0.shape[0];
         let w = Input::new(w, "w", 3)?;
-        w.expect(py, "w", &[(Some(episodes), "episodes E, the length of x0"), (None, "T"), (Some(n), "state dimension n")])?;
+        w.expect(
+            py,
+            "w",
+            &[
+                (Some(episodes), "episodes E, the length of x0"),
+                (None, "T"),
+                (Some(n), "state dimension n"),
+            ],
+        )?;
         let steps = w.shape[1];
         let wh = Input::new(w_hat, "w_hat", 4)?;
-        wh.expect(py, "w_hat", &[(Some(episodes), "episodes E"), (Some(steps), "T, axis 1 of w"), (Some(k), "the horizon k"), (Some(n), "state dimension n")])?;
+        wh.expect(
+            py,
+            "w_hat",
+            &[
+                (Some(episodes), "episodes E"),
+                (Some(steps), "T, axis 1 of w"),
+                (Some(k), "the horizon k"),
+                (Some(n), "state dimension n"),
+            ],
+        )?;
         let (x0d, wd, whd) = (x0.data(), w.data(), wh.data());
-        let costs = detached(py, || self.inner.rollout_batch(&x0d, &wd, &whd, episodes, steps, threads))?;
+        let costs = detached(py, || {
+            self.inner.rollout_batch(&x0d, &wd, &whd, episodes, steps, threads)
+        })?;
         Ok(vec1(py, costs))
     }
 
@@ -193,7 +251,12 @@ impl PyLqMpc {
         detached(py, || self.inner.optimal_cost(&x0d, &wd, steps))
     }
 
-    fn regret_terms<'py>(&self, py: Python<'py>, w: &Bound<'py, PyAny>, w_hat: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    fn regret_terms<'py>(
+        &self,
+        py: Python<'py>,
+        w: &Bound<'py, PyAny>,
+        w_hat: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let w = self.w_input(py, w)?;
         let steps = w.shape[0];
         let wh = self.w_hat_input(py, w_hat, steps)?;
@@ -203,6 +266,11 @@ impl PyLqMpc {
     }
 
     fn __repr__(&self) -> String {
-        format!("LqMpc(n={}, m={}, horizon={})", self.inner.n(), self.inner.m(), self.inner.horizon())
+        format!(
+            "LqMpc(n={}, m={}, horizon={})",
+            self.inner.n(),
+            self.inner.m(),
+            self.inner.horizon()
+        )
     }
 }

@@ -19,11 +19,15 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
 }
 
 fn arrd<'py>(py: Python<'py>, v: Vec<f64>, shape: &[usize]) -> Bound<'py, PyArrayDyn<f64>> {
-    ArrayD::from_shape_vec(IxDyn(shape), v).expect("buffer length matches shape").into_pyarray(py)
+    ArrayD::from_shape_vec(IxDyn(shape), v)
+        .expect("buffer length matches shape")
+        .into_pyarray(py)
 }
 
 fn loss_kind(py: Python<'_>, name: &Bound<'_, PyAny>) -> PyResult<LossKind> {
-    let name: String = name.extract().map_err(|_| to_pyerr(py, MpcError::param("loss", "must be a str: 'tailored', 'mse' or 'mae'")))?;
+    let name: String = name
+        .extract()
+        .map_err(|_| to_pyerr(py, MpcError::param("loss", "must be a str: 'tailored', 'mse' or 'mae'")))?;
     LossKind::parse(&name).map_err(|e| to_pyerr(py, e))
 }
 
@@ -36,7 +40,14 @@ pub struct TheoryCore {
 #[pymethods]
 impl TheoryCore {
     #[new]
-    fn new(py: Python<'_>, A: &Bound<'_, PyAny>, B: &Bound<'_, PyAny>, Q: &Bound<'_, PyAny>, R: &Bound<'_, PyAny>, horizon: &Bound<'_, PyAny>) -> PyResult<Self> {
+    fn new(
+        py: Python<'_>,
+        A: &Bound<'_, PyAny>,
+        B: &Bound<'_, PyAny>,
+        Q: &Bound<'_, PyAny>,
+        R: &Bound<'_, PyAny>,
+        horizon: &Bound<'_, PyAny>,
+    ) -> PyResult<Self> {
         let horizon = int_arg(horizon, "horizon")?;
         let (a, b, q, r) = (matrix(A, "A")?, matrix(B, "B")?, matrix(Q, "Q")?, matrix(R, "R")?);
         let inner = detached(py, move || LqMpc::new(a, b, q, r, horizon))?;
@@ -65,7 +76,14 @@ impl TheoryCore {
 
     /// `(L(θ), ∇_θ L(θ))` of one window: `loss` in {"tailored", "mse", "mae"}, `w_window`
     /// (h, n) with 1 ≤ h ≤ k, `phi` (p,), `theta` (p, k, n). The gradient has shape (p, k, n).
-    fn loss_grad<'py>(&self, py: Python<'py>, loss: &Bound<'py, PyAny>, w_window: &Bound<'py, PyAny>, phi: &Bound<'py, PyAny>, theta: &Bound<'py, PyAny>) -> PyResult<(f64, Bound<'py, PyArrayDyn<f64>>)> {
+    fn loss_grad<'py>(
+        &self,
+        py: Python<'py>,
+        loss: &Bound<'py, PyAny>,
+        w_window: &Bound<'py, PyAny>,
+        phi: &Bound<'py, PyAny>,
+        theta: &Bound<'py, PyAny>,
+    ) -> PyResult<(f64, Bound<'py, PyArrayDyn<f64>>)> {
         let (n, k) = (self.inner.n(), self.inner.horizon());
         let kind = loss_kind(py, loss)?;
         let ww = Input::new(w_window, "w_window", 2)?;
@@ -74,7 +92,15 @@ impl TheoryCore {
         let ph = Input::new(phi, "phi", 1)?;
         let p = ph.shape[0];
         let th = Input::new(theta, "theta", 3)?;
-        th.expect(py, "theta", &[(Some(p), "features p, the length of phi"), (Some(k), "the horizon k"), (Some(n), "state dimension n")])?;
+        th.expect(
+            py,
+            "theta",
+            &[
+                (Some(p), "features p, the length of phi"),
+                (Some(k), "the horizon k"),
+                (Some(n), "state dimension n"),
+            ],
+        )?;
         let (wd, pd, td) = (ww.data(), ph.data(), th.data());
         let (l, g) = detached(py, || self.inner.loss_grad_theta(kind, &wd, h, &pd, &td))?;
         Ok((l, arrd(py, g, &[p, k, n])))
@@ -86,22 +112,55 @@ impl TheoryCore {
     /// `grad_norms` (E, T), `theta_final` (E, p, k, n).
     #[pyo3(signature = (loss, w, phi, theta0, radius, grad_bound, threads=None))]
     #[allow(clippy::too_many_arguments)]
-    fn online_batch<'py>(&self, py: Python<'py>, loss: &Bound<'py, PyAny>, w: &Bound<'py, PyAny>, phi: &Bound<'py, PyAny>, theta0: &Bound<'py, PyAny>, radius: &Bound<'py, PyAny>, grad_bound: &Bound<'py, PyAny>, threads: Option<&Bound<'py, PyAny>>) -> PyResult<Bound<'py, PyDict>> {
+    fn online_batch<'py>(
+        &self,
+        py: Python<'py>,
+        loss: &Bound<'py, PyAny>,
+        w: &Bound<'py, PyAny>,
+        phi: &Bound<'py, PyAny>,
+        theta0: &Bound<'py, PyAny>,
+        radius: &Bound<'py, PyAny>,
+        grad_bound: &Bound<'py, PyAny>,
+        threads: Option<&Bound<'py, PyAny>>,
+    ) -> PyResult<Bound<'py, PyDict>> {
         let (n, k) = (self.inner.n(), self.inner.horizon());
         let kind = loss_kind(py, loss)?;
         let radius = float_arg(radius, "radius")?;
         let grad_bound = float_arg(grad_bound, "grad_bound")?;
         let threads = threads_arg(threads)?;
         let w = Input::new(w, "w", 3)?;
-        w.expect(py, "w", &[(None, "episodes E"), (None, "T"), (Some(n), "state dimension n")])?;
+        w.expect(
+            py,
+            "w",
+            &[(None, "episodes E"), (None, "T"), (Some(n), "state dimension n")],
+        )?;
         let (episodes, steps) = (w.shape[0], w.shape[1]);
         let ph = Input::new(phi, "phi", 3)?;
-        ph.expect(py, "phi", &[(Some(episodes), "episodes E, axis 0 of w"), (Some(steps), "T, axis 1 of w"), (None, "features p")])?;
+        ph.expect(
+            py,
+            "phi",
+            &[
+                (Some(episodes), "episodes E, axis 0 of w"),
+                (Some(steps), "T, axis 1 of w"),
+                (None, "features p"),
+            ],
+        )?;
         let p = ph.shape[2];
         let th = Input::new(theta0, "theta0", 3)?;
-        th.expect(py, "theta0", &[(Some(p), "features p, axis 2 of phi"), (Some(k), "the horizon k"), (Some(n), "state dimension n")])?;
+        th.expect(
+            py,
+            "theta0",
+            &[
+                (Some(p), "features p, axis 2 of phi"),
+                (Some(k), "the horizon k"),
+                (Some(n), "state dimension n"),
+            ],
+        )?;
         let (wd, pd, td) = (w.data(), ph.data(), th.data());
-        let runs: Vec<OnlineRun> = detached(py, || self.inner.online_delayed_ogd_batch(kind, &wd, &pd, p, episodes, steps, &td, radius, grad_bound, threads))?;
+        let runs: Vec<OnlineRun> = detached(py, || {
+            self.inner
+                .online_delayed_ogd_batch(kind, &wd, &pd, p, episodes, steps, &td, radius, grad_bound, threads)
+        })?;
         let mut w_hat = Vec::with_capacity(episodes * steps * k * n);
         let mut losses = Vec::with_capacity(episodes * steps);
         let mut norms = Vec::with_capacity(episodes * steps);
@@ -122,7 +181,12 @@ impl TheoryCore {
 
     /// Exact per-step loss discrepancy of the tailored loss, `LD_t = ‖∇L_t − ∇ψ_t'Hψ_t‖`
     /// (θ-independent): `w` (T, n), `phi_norms` (T,) = ‖φ_t‖. Returns (T,).
-    fn tailored_loss_discrepancy<'py>(&self, py: Python<'py>, w: &Bound<'py, PyAny>, phi_norms: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    fn tailored_loss_discrepancy<'py>(
+        &self,
+        py: Python<'py>,
+        w: &Bound<'py, PyAny>,
+        phi_norms: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let n = self.inner.n();
         let w = Input::new(w, "w", 2)?;
         w.expect(py, "w", &[(None, "T"), (Some(n), "state dimension n")])?;
@@ -135,6 +199,11 @@ impl TheoryCore {
     }
 
     fn __repr__(&self) -> String {
-        format!("TheoryCore(n={}, m={}, horizon={})", self.inner.n(), self.inner.m(), self.inner.horizon())
+        format!(
+            "TheoryCore(n={}, m={}, horizon={})",
+            self.inner.n(),
+            self.inner.m(),
+            self.inner.horizon()
+        )
     }
 }
