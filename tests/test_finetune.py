@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import itertools
 import json
+import warnings
 
 import numpy as np
 import pytest
 
 from instructmpc.finetune import PreferencePair, PreferenceStore, preference_pairs, scenario_distances
+from instructmpc.finetune.store import TornLineWarning
 from instructmpc.l2d import InvalidArgumentError
 
 TASK = "Robot wind forecast: name the direction a gust hitting the robot at this step comes from, or calm"
@@ -63,7 +65,8 @@ def test_store_is_durable_deduplicated_and_survives_a_torn_line(tmp_path) -> Non
     # a crash in the middle of a write leaves a torn last line
     with open(path, "a", encoding="utf-8") as fh:
         fh.write(json.dumps(pairs[4].to_json())[:20])
-    again = PreferenceStore(path)
+    with pytest.warns(TornLineWarning):
+        again = PreferenceStore(path)
     assert [p.context for p in again] == ["c0", "c1", "c2", "c3"]
     assert path.read_text().endswith("\n")
     assert again.append([pairs[4]]) == 1
@@ -134,3 +137,29 @@ def test_trl_engine_runs_one_round_and_moves_toward_chosen(tmp_path) -> None:  #
     assert m.steps == 2
     j = names.index("north")
     assert after[:, j].mean() > before[:, j].mean()
+
+
+def test_store_keeps_a_valid_last_line_that_lacks_its_newline(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Only a line that does not parse is torn; a complete record without its newline is data."""
+    path = tmp_path / "pairs.jsonl"
+    pairs = [PreferencePair(f"c{i}", "west", "calm", 0.1, 1.0, episode=0, t=i) for i in range(4)]
+    # written by hand, independently of the store: two full lines, the third without "\n"
+    path.write_text("".join(json.dumps(p.to_json()) + "\n" for p in pairs[:2]) + json.dumps(pairs[2].to_json()))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a kept line is no repair worth a warning
+        store = PreferenceStore(path)
+    assert [p.context for p in store] == ["c0", "c1", "c2"]
+    assert store.append([pairs[3]]) == 1
+    lines = path.read_text().splitlines()
+    assert [json.loads(line)["context"] for line in lines] == ["c0", "c1", "c2", "c3"]
+    assert [p.context for p in PreferenceStore(path)] == ["c0", "c1", "c2", "c3"]
+    # a torn record is dropped, with a warning
+    with open(path, "a", encoding="utf-8") as fh:
+        fh.write('{"context": "c4", "cho')
+    with pytest.warns(TornLineWarning, match="torn"):
+        again = PreferenceStore(path)
+    assert len(again) == 4 and path.read_text().endswith("}\n")
+    # a bad line in the middle is corruption, not a torn write: it raises, naming the line
+    path.write_text(json.dumps(pairs[0].to_json()) + "\nnot json\n" + json.dumps(pairs[1].to_json()) + "\n")
+    with pytest.raises(InvalidArgumentError, match=r"pairs.jsonl:2"):
+        PreferenceStore(path)

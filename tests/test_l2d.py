@@ -27,6 +27,7 @@ from instructmpc.l2d import (  # noqa: E402
     ScenarioLibrary,
     ScoringFallbackWarning,
 )
+from instructmpc.l2d.hf import SuffixTruncatedWarning  # noqa: E402
 
 TASK = "Robot wind forecast: name the direction a gust hitting the robot at this step comes from, or calm"
 
@@ -139,8 +140,9 @@ def test_model_load_errors_name_the_path(tmp_path) -> None:  # type: ignore[no-u
 
 
 def test_mid_run_scoring_failure_falls_back_to_last_good(l2d: LanguageToDistribution, monkeypatch) -> None:  # type: ignore[no-untyped-def]
-    good = l2d.probabilities(["Weather radar: a strong gust from the north arrives now. fresh"])[0]
     backend = l2d.backend
+    l2d = LanguageToDistribution(_scenarios(), TASK, model=backend, fallback="last_good")  # on request only
+    good = l2d.probabilities(["Weather radar: a strong gust from the north arrives now. fresh"])[0]
 
     def boom(*args: object, **kwargs: object) -> None:
         raise RuntimeError("simulated out-of-memory")
@@ -232,3 +234,89 @@ def test_a_local_checkpoint_directory_works_by_path(l2d: LanguageToDistribution)
 
     by_path = LanguageToDistribution(_scenarios(), TASK, model=bundled_model_dir(), batch_size=8)
     np.testing.assert_allclose(by_path.probabilities(CONTEXTS[:2]), l2d.probabilities(CONTEXTS[:2]), atol=1e-6)
+
+
+def test_duplicate_scenario_names_raise_instead_of_merging() -> None:
+    """Two trajectories under one name must not silently become one scenario."""
+    traj = np.stack([np.zeros((3, 2)), np.ones((3, 2))])
+    with pytest.raises(ScenarioError, match="unique") as err:
+        ScenarioLibrary(names=("a", "a"), trajectories=traj)
+    assert err.value.argument == "names"
+    with pytest.raises(ScenarioError) as err:
+        ScenarioLibrary(names=("a", "b"), trajectories=np.zeros((3, 3, 2)))  # 3 trajectories, 2 names
+    assert err.value.argument == "trajectories"
+    lib = ScenarioLibrary(names=("a", "b"), trajectories=traj)
+    assert lib.names == ("a", "b") and len(lib) == 2
+
+
+class _FailAfter:
+    """Scores ``calls_ok`` calls (the first candidate gets almost all mass), then fails."""
+
+    def __init__(self, calls_ok: int) -> None:
+        self.version = 0
+        self.calls_ok = calls_ok
+
+    def score(self, prefix: str, suffixes: Sequence[str], candidates: Sequence[str]) -> np.ndarray:
+        if self.calls_ok <= 0:
+            raise RuntimeError("backend down")
+        self.calls_ok -= 1
+        return np.array([[0.0] + [-20.0] * (len(candidates) - 1) for _ in suffixes])
+
+
+def test_default_fallback_is_the_uniform_prior_not_the_last_forecast() -> None:
+    """A gust forecast scored once must not be replayed onto later, unscored steps."""
+    l2d = LanguageToDistribution(_scenarios(), TASK, model=_FailAfter(1))
+    first = l2d.probabilities(["gust now"])[0]
+    assert first[0] > 0.99
+    with pytest.warns(ScoringFallbackWarning, match="uniform"):
+        p = l2d.probabilities(["unrelated later step"])
+    np.testing.assert_array_equal(p, np.full((1, 4), 0.25))
+    # a scenario the user names as safe
+    safe = LanguageToDistribution(_scenarios(), TASK, model=_FailAfter(1), fallback="safe", safe_scenario="west")
+    safe.probabilities(["gust now"])
+    with pytest.warns(ScoringFallbackWarning, match="'west'"):
+        p = safe.probabilities(["unrelated later step"])
+    np.testing.assert_array_equal(p, [[0.0, 0.0, 1.0, 0.0]])
+    # last_good only when asked for
+    last = LanguageToDistribution(_scenarios(), TASK, model=_FailAfter(1), fallback="last_good")
+    last.probabilities(["gust now"])
+    with pytest.warns(ScoringFallbackWarning, match="last_good"):
+        p = last.probabilities(["unrelated later step"])
+    np.testing.assert_array_equal(p[0], first)
+    for kwargs, argument in [
+        ({"fallback": "safe"}, "safe_scenario"),
+        ({"fallback": "safe", "safe_scenario": "tornado"}, "safe_scenario"),
+        ({"safe_scenario": "calm"}, "safe_scenario"),  # would be ignored by the uniform prior
+        ({"fallback": "previous"}, "fallback"),
+    ]:
+        with pytest.raises(InvalidArgumentError) as err:
+            LanguageToDistribution(_scenarios(), TASK, model=_FailAfter(1), **kwargs)  # type: ignore[arg-type]
+        assert err.value.argument == argument
+
+
+def test_a_suffix_longer_than_the_window_is_cut_with_one_warning_per_context(l2d: LanguageToDistribution) -> None:
+    """The cut keeps the last ``max_suffix_tokens`` tokens (checked against a plain forward)
+    and warns the first time each distinct suffix is cut, not on every call."""
+    import torch
+
+    backend = l2d.backend
+    window = backend.max_suffix_tokens
+    long_a = l2d.suffix("Radar log: " + " ".join(f"reading {i} calm." for i in range(60)) + " Gust from the west now.")
+    long_b = l2d.suffix("Operator notes: " + " ".join(f"item {i} fine." for i in range(60)) + " All quiet.")
+    short = l2d.suffix("All quiet.")
+    ids_a = backend.encode(long_a)
+    assert len(ids_a) > window and len(backend.encode(long_b)) > window
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        lp = backend.score(l2d.prefix, [long_a, short], l2d.candidates)
+        backend.score(l2d.prefix, [long_a], l2d.candidates)  # same context again: no new warning
+        backend.score(l2d.prefix, [long_b, long_a], l2d.candidates)  # a new long context: one more
+    cut = [w for w in seen if issubclass(w.category, SuffixTruncatedWarning)]
+    assert len(cut) == 2, [str(w.message) for w in cut]
+    assert f"{len(ids_a)} tokens" in str(cut[0].message)
+    ids = backend.encode(l2d.prefix) + ids_a[-window:]
+    with torch.no_grad():
+        ref = torch.log_softmax(backend.model(input_ids=torch.tensor([ids])).logits[0, -1].double(), -1)
+    for j, cand in enumerate(l2d.candidates):
+        (tok,) = backend.encode(cand)
+        assert math.isclose(lp[0, j], float(ref[tok]), abs_tol=2e-4), cand

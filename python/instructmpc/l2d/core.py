@@ -41,7 +41,7 @@ def sanitize_context(text: str, max_chars: int = 2000) -> str:
 class LanguageToDistribution:
     """The paper's L2D module ``g_θ``: ``p(s | c)`` from a causal LM, ``ŵ = Σ_s p(s|c) w^s``.
 
-    The prompt of context ``c`` is (DESIGN §4, the paper's template)::
+    The prompt of context ``c`` is (the paper's template; see ``docs/design.md``)::
 
         {task}.\\n
         Given the current context: {example_1}, the expected scenario is {name_1}.\\n   (few-shot)
@@ -61,8 +61,13 @@ class LanguageToDistribution:
         batch_size: contexts per forward pass (Hugging Face backend).
         cache_size: number of contexts whose probabilities are cached (0 disables the cache).
         max_context_chars: contexts are cut to this many characters (see :func:`sanitize_context`).
-        fallback: prior used when scoring fails: ``"last_good"`` (most recent successful row,
-            uniform before any) or ``"uniform"``.
+        fallback: prior used, with a :class:`ScoringFallbackWarning`, for contexts that could not
+            be scored: ``"uniform"`` (default, ``1/S`` each), ``"safe"`` (all mass on
+            ``safe_scenario``) or ``"last_good"`` (the most recent successfully scored row,
+            uniform before any; only on request, since it can replay e.g. a gust forecast onto
+            unrelated steps).
+        safe_scenario: name of the scenario that is safe to assume when nothing is known;
+            required by, and only allowed with, ``fallback="safe"``.
     """
 
     def __init__(
@@ -75,7 +80,8 @@ class LanguageToDistribution:
         batch_size: int = 16,
         cache_size: int = 100_000,
         max_context_chars: int = 2000,
-        fallback: Literal["last_good", "uniform"] = "last_good",
+        fallback: Literal["uniform", "safe", "last_good"] = "uniform",
+        safe_scenario: str | None = None,
     ) -> None:
         if isinstance(scenarios, ScenarioLibrary):
             self.names: tuple[str, ...] = scenarios.names
@@ -84,8 +90,14 @@ class LanguageToDistribution:
             self.names, self.trajectories = as_trajectories(scenarios)
         if not isinstance(task, str) or not task.strip():
             raise InvalidArgumentError("task", "must be a non-empty string")
-        if fallback not in ("last_good", "uniform"):
-            raise InvalidArgumentError("fallback", f"must be 'last_good' or 'uniform', got {fallback!r}")
+        if fallback not in ("uniform", "safe", "last_good"):
+            raise InvalidArgumentError("fallback", f"must be 'uniform', 'safe' or 'last_good', got {fallback!r}")
+        if fallback == "safe" and safe_scenario not in self.names:
+            raise InvalidArgumentError(
+                "safe_scenario", f"fallback='safe' needs one of {list(self.names)}, got {safe_scenario!r}"
+            )
+        if fallback != "safe" and safe_scenario is not None:
+            raise InvalidArgumentError("safe_scenario", f"is only used with fallback='safe' (fallback is {fallback!r})")
         if not isinstance(cache_size, int) or cache_size < 0:
             raise InvalidArgumentError("cache_size", f"must be an int >= 0, got {cache_size!r}")
         if not isinstance(max_context_chars, int) or max_context_chars < 1:
@@ -97,6 +109,7 @@ class LanguageToDistribution:
         self.examples = tuple((sanitize_context(c, max_context_chars), s) for c, s in examples)
         self.max_context_chars = max_context_chars
         self.fallback = fallback
+        self.safe_scenario = safe_scenario
         self.cache_size = cache_size
         self.candidates: tuple[str, ...] = tuple(" " + n.strip() for n in self.names)
         if isinstance(model, ScoringBackend):
@@ -159,6 +172,8 @@ class LanguageToDistribution:
     def _prior(self) -> NDArray[np.float64]:
         if self.fallback == "last_good" and self._last_good is not None:
             return self._last_good.copy()
+        if self.fallback == "safe":
+            return np.eye(len(self.names))[self.names.index(str(self.safe_scenario))]
         return np.full(len(self.names), 1.0 / len(self.names))
 
     def logits(self, contexts: Sequence[str]) -> NDArray[np.float64]:
@@ -213,7 +228,8 @@ class LanguageToDistribution:
             except Exception as exc:
                 self.stats["fallbacks"] += len(uniq)
                 warnings.warn(
-                    f"L2D scoring failed ({type(exc).__name__}: {exc}); using the {self.fallback} prior "
+                    f"L2D scoring failed ({type(exc).__name__}: {exc}); using the "
+                    f"{self.fallback if self.fallback != 'safe' else repr(self.safe_scenario)} prior "
                     f"for {len(uniq)} context(s)",
                     ScoringFallbackWarning,
                     stacklevel=2,

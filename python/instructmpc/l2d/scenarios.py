@@ -72,7 +72,20 @@ class ScenarioLibrary:
     metadata: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        names, traj = as_trajectories(dict(zip(self.names, self.trajectories, strict=True)))
+        # Checked here, before the dict below would silently merge repeated names into one.
+        given = tuple(self.names)
+        if len(set(given)) != len(given):
+            repeated = sorted({n for n in given if given.count(n) > 1})
+            raise ScenarioError("names", f"scenario names must be unique, repeated: {repeated}")
+        try:
+            arrays = np.asarray(self.trajectories, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ScenarioError("trajectories", f"expected a numeric (S, k, n) array: {exc}") from exc
+        if arrays.ndim != 3 or arrays.shape[0] != len(given):
+            raise ScenarioError(
+                "trajectories", f"expected shape ({len(given)}, k, n), one trajectory per name, got {arrays.shape}"
+            )
+        names, traj = as_trajectories(dict(zip(given, arrays, strict=True)))
         object.__setattr__(self, "names", names)
         object.__setattr__(self, "trajectories", traj)
         counts = np.asarray(self.counts, dtype=np.int64)
