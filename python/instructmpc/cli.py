@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 from collections.abc import Sequence
 
@@ -18,6 +19,7 @@ from .experiments import costs
 __all__ = ["build_parser", "main"]
 
 _EXPERIMENTS = ("robot", "energy", "theory")
+_NAMED_MESSAGE = re.compile(r"([A-Za-z_][A-Za-z0-9_]*): (.+)", re.DOTALL)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -37,11 +39,72 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _input_error(err: BaseException) -> tuple[str | None, str] | None:
+    """``(argument, message)`` if ``err`` is a user-input error of this package, else ``None``.
+
+    Input errors are the package's ``ValueError`` subclasses (control core and L2D), which
+    name the offending argument in ``.argument``, and :class:`ModelLoadError` (a model path
+    that cannot be loaded). Anything else is a bug or an environment failure and keeps its
+    traceback.
+    """
+    from .errors import MpcError
+    from .l2d.errors import L2DError, ModelLoadError
+
+    if isinstance(err, ModelLoadError):
+        return "model", str(err)
+    if not (isinstance(err, ValueError) and isinstance(err, (MpcError, L2DError))):
+        return None
+    argument = getattr(err, "argument", None)
+    message = getattr(err, "message", None)
+    if not isinstance(message, str) or not message:
+        message = str(err)
+    if not isinstance(argument, str) or not argument:
+        # Without the attribute the package's convention is a message "argument: what is wrong".
+        named = _NAMED_MESSAGE.match(message)
+        return (named.group(1), named.group(2)) if named else (None, message)
+    # The classes' str() repeats the argument; print it once.
+    for prefix in (f"invalid argument `{argument}`: ", f"{argument}: "):
+        if message.startswith(prefix):
+            message = message[len(prefix) :]
+            break
+    return argument, message
+
+
+def _option_name(parser: argparse.ArgumentParser, argument: str) -> str:
+    """``--days`` if the command has that option for ``argument`` (``days``), else ``argument``."""
+    flag = "--" + argument.replace("_", "-")
+    return flag if flag in parser._option_string_actions else argument
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Runs one command; returns the process exit code."""
-    args = build_parser().parse_args(argv)
-    result = args.func(args)
+    """Runs one command; returns the process exit code.
+
+    A user-input error of the package (see :func:`_input_error`) is printed as one line,
+    ``instructmpc <command>: error: <argument>: <message>`` on stderr, and gives exit code 2,
+    like argparse's own usage errors; other exceptions propagate with their traceback.
+    """
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        result = args.func(args)
+    except Exception as err:
+        found = _input_error(err)
+        if found is None:
+            raise
+        argument, message = found
+        command_parser = _command_parsers(parser).get(args.command, parser)
+        where = f"{_option_name(command_parser, argument)}: " if argument else ""
+        print(f"{command_parser.prog}: error: {where}{' '.join(message.split())}", file=sys.stderr)
+        return 2
     return int(result) if isinstance(result, int) else 0
+
+
+def _command_parsers(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    """The subcommands' parsers by name."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return dict(action.choices)
+    return {}
 
 
 if __name__ == "__main__":
