@@ -1,0 +1,113 @@
+"""Settings of the operator console (one frozen dataclass, validated on construction)."""
+
+from __future__ import annotations
+
+import ipaddress
+from dataclasses import dataclass
+
+from ..l2d.errors import InvalidArgumentError
+
+__all__ = ["APPS", "ConsoleConfig", "MAX_INSTRUCTION_CHARS", "is_loopback"]
+
+#: Longest instruction accepted by ``POST /api/instruction`` (characters, before sanitizing).
+#: Longer ones get HTTP 413; the page's text box enforces the same limit.
+MAX_INSTRUCTION_CHARS = 500
+#: Plants the console can drive.
+APPS: tuple[str, ...] = ("robot",)
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` (an IP literal or ``localhost``) names only this machine."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+@dataclass(frozen=True)
+class ConsoleConfig:
+    """What ``instructmpc console`` serves and how it runs the loop.
+
+    Attributes:
+        host: address to bind (default loopback only; the console has no authentication).
+        port: TCP port.
+        app: plant to drive (only ``"robot"``).
+        model: ``None`` (bundled SmolLM2-135M) or a local checkpoint / ``.gguf`` path.
+        run_dir: the closed loop's run directory (pairs, adapters, state; reopening resumes)
+            plus the console's own ``console.json`` (episode costs, instruction history).
+        steps_per_second: initial control rate (steps/s), changeable at run time.
+        seed: wind seed of the first episode (episode ``e`` uses ``[seed, e]``); ``None`` draws
+            one from the OS.
+        threshold: new preference pairs per DPO round.
+        horizon: MPC / scenario horizon k (steps).
+        T: steps per episode; the episode restarts with a new wind seed after ``T`` steps.
+        training: ``"background"`` (DPO rounds in a worker thread; control keeps the previous
+            adapter meanwhile) or ``"inline"``.
+        max_instruction_chars: instruction length limit (characters).
+        instruction_rate: sustained POST requests per second allowed per client address.
+        instruction_burst: POST requests a client may send at once before being limited.
+        max_subscribers: simultaneous event streams (``GET /api/events``).
+        history_size: instructions kept in the history.
+        history_episodes: simulated episodes the scenario library is estimated from.
+        min_rate, max_rate: bounds of ``steps_per_second`` (steps/s).
+        allowed_hosts: ``Host`` header values accepted; ``None`` derives them from ``host``
+            (loopback names when bound to loopback, which blocks DNS-rebinding pages; any
+            otherwise).
+    """
+
+    host: str = "127.0.0.1"
+    port: int = 8765
+    app: str = "robot"
+    model: str | None = None
+    run_dir: str = "results/console-run"
+    steps_per_second: float = 4.0
+    seed: int | None = None
+    threshold: int = 240
+    horizon: int = 10
+    T: int = 240
+    training: str = "background"
+    max_instruction_chars: int = MAX_INSTRUCTION_CHARS
+    instruction_rate: float = 5.0
+    instruction_burst: int = 20
+    max_subscribers: int = 16
+    history_size: int = 50
+    history_episodes: int = 200
+    min_rate: float = 0.2
+    max_rate: float = 50.0
+    allowed_hosts: tuple[str, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.host, str) or not self.host:
+            raise InvalidArgumentError("host", f"must be a non-empty string, got {self.host!r}")
+        if not isinstance(self.port, int) or not (0 <= self.port <= 65535):
+            raise InvalidArgumentError("port", f"must be an int in [0, 65535], got {self.port!r}")
+        if self.app not in APPS:
+            raise InvalidArgumentError("app", f"must be one of {APPS}, got {self.app!r}")
+        if self.training not in ("background", "inline"):
+            raise InvalidArgumentError("training", f"must be 'background' or 'inline', got {self.training!r}")
+        for name in ("threshold", "horizon", "T", "max_instruction_chars", "instruction_burst", "max_subscribers", "history_size", "history_episodes"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise InvalidArgumentError(name, f"must be a positive int, got {v!r}")
+        if self.horizon > self.T:
+            raise InvalidArgumentError("horizon", f"must be <= T = {self.T}, got {self.horizon}")
+        if not (0 < self.min_rate <= self.max_rate):
+            raise InvalidArgumentError("min_rate", f"need 0 < min_rate <= max_rate, got {self.min_rate}, {self.max_rate}")
+        if not (self.min_rate <= self.steps_per_second <= self.max_rate):
+            raise InvalidArgumentError(
+                "steps_per_second", f"must be in [{self.min_rate}, {self.max_rate}] steps/s, got {self.steps_per_second!r}"
+            )
+        if not (self.instruction_rate > 0):
+            raise InvalidArgumentError("instruction_rate", f"must be > 0 requests/s, got {self.instruction_rate!r}")
+        if self.seed is not None and (not isinstance(self.seed, int) or self.seed < 0):
+            raise InvalidArgumentError("seed", f"must be an int >= 0 or None, got {self.seed!r}")
+
+    def hosts(self) -> tuple[str, ...]:
+        """The accepted ``Host`` header names (see ``allowed_hosts``)."""
+        if self.allowed_hosts is not None:
+            return self.allowed_hosts
+        if is_loopback(self.host):
+            return ("127.0.0.1", "localhost", "::1", "[::1]")
+        return ("*",)
