@@ -36,6 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
                 raise
             continue
         module.register(sub)
+    importlib.import_module("instructmpc.console").register(sub)  # the live operator console
     return parser
 
 
