@@ -2,8 +2,12 @@
 argument, so `make venv` installs them before the package itself is built."""
 
 import sys
-import tomllib
 from pathlib import Path
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10: the package runs there, this build helper does not
+    sys.exit("scripts/extra_requirements.py needs Python >= 3.11 (tomllib) to read pyproject.toml")
 
 project = tomllib.loads((Path(__file__).resolve().parent.parent / "pyproject.toml").read_text())["project"]
 reqs = list(project["dependencies"])

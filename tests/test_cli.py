@@ -18,6 +18,7 @@ def _run(args: list[str], cwd: Path, timeout: float = 300) -> subprocess.Complet
     return subprocess.run(
         [sys.executable, "-m", "instructmpc", *args],
         cwd=cwd,
+        check=False,  # the exit status is what the tests check
         capture_output=True,
         text=True,
         timeout=timeout,

@@ -93,12 +93,16 @@ def trained(tmp_path_factory):  # type: ignore[no-untyped-def]
     before = l2d.probabilities(contexts)
     metrics = dpo_round(l2d, pairs, DpoSettings(max_steps=4, batch_size=4, seed=1))
     after = l2d.probabilities(contexts)
-    adir = save_adapter(l2d.backend, tmp_path_factory.mktemp("adapters") / "round-0001", {"dataset_size": len(pairs), "metrics": {"loss_last": metrics.loss_last}})
+    adir = save_adapter(
+        l2d.backend,
+        tmp_path_factory.mktemp("adapters") / "round-0001",
+        {"dataset_size": len(pairs), "metrics": {"loss_last": metrics.loss_last}},
+    )
     return l2d, contexts, before, after, adir, metrics
 
 
 def test_one_short_dpo_round_raises_the_chosen_probability(trained) -> None:  # type: ignore[no-untyped-def]
-    l2d, contexts, before, after, _, metrics = trained
+    l2d, _, before, after, _, metrics = trained
     j = l2d.names.index("west")
     assert np.all(after[:, j] > before[:, j]), (before[:, j], after[:, j])
     assert metrics.steps == 4 and metrics.loss_last < metrics.loss_first
@@ -110,7 +114,7 @@ def test_adapter_save_and_reload_reproduce_probabilities(trained) -> None:  # ty
     from instructmpc.finetune.dpo import ADAPTER_META, latest_adapter
     from instructmpc.l2d import LanguageToDistribution
 
-    l2d, contexts, _, after, adir, _ = trained
+    _, contexts, _, after, adir, _ = trained
     meta = json.loads((adir / ADAPTER_META).read_text())
     assert meta["dataset_size"] == 8 and "loss_last" in meta["metrics"]
     assert not [p for p in adir.parent.iterdir() if p.name.startswith(".")]  # no temp dir left
@@ -132,7 +136,9 @@ def test_trl_engine_runs_one_round_and_moves_toward_chosen(tmp_path) -> None:  #
     ctx = ["Expect a strong northerly gust this step.", "Weather radar: a strong gust from the north arrives now."]
     pairs = [PreferencePair(c, "north", "calm", 0.0, 1.0, t=i) for i, c in enumerate(ctx)]
     before = l2d.probabilities(ctx)
-    m = dpo_round(l2d, pairs, DpoSettings(engine="trl", max_steps=2, batch_size=2, learning_rate=3e-3), workdir=tmp_path)
+    m = dpo_round(
+        l2d, pairs, DpoSettings(engine="trl", max_steps=2, batch_size=2, learning_rate=3e-3), workdir=tmp_path
+    )
     after = l2d.probabilities(ctx)
     assert m.steps == 2
     j = names.index("north")

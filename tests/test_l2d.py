@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 pytest.importorskip("torch")
 pytest.importorskip("transformers")
 
-from instructmpc.l2d import (  # noqa: E402
+from instructmpc.l2d import (
     InvalidArgumentError,
     LanguageToDistribution,
     ModelLoadError,
@@ -27,7 +27,7 @@ from instructmpc.l2d import (  # noqa: E402
     ScenarioLibrary,
     ScoringFallbackWarning,
 )
-from instructmpc.l2d.hf import SuffixTruncatedWarning  # noqa: E402
+from instructmpc.l2d.hf import SuffixTruncatedWarning
 
 TASK = "Robot wind forecast: name the direction a gust hitting the robot at this step comes from, or calm"
 
@@ -115,7 +115,9 @@ _ADVERSARIAL = st.one_of(
 )
 
 
-@settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@settings(
+    max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture]
+)
 @given(ctx=_ADVERSARIAL)
 @example(ctx="\u0000" * 50)
 def test_predictions_never_leave_the_scenario_hull(l2d: LanguageToDistribution, ctx: str) -> None:
@@ -135,7 +137,7 @@ def test_model_load_errors_name_the_path(tmp_path) -> None:  # type: ignore[no-u
     (tmp_path / "empty").mkdir()
     with pytest.raises(ModelLoadError, match="empty"):
         LanguageToDistribution(_scenarios(), TASK, model=tmp_path / "empty")
-    with pytest.raises(OSError):  # ModelLoadError is an OSError too
+    with pytest.raises(OSError, match="empty"):  # ModelLoadError is an OSError too
         LanguageToDistribution(_scenarios(), TASK, model=tmp_path / "empty")
 
 
@@ -204,7 +206,7 @@ def test_bad_inputs_raise_typed_errors_naming_the_argument() -> None:
         l2d.probabilities("a single string")  # type: ignore[arg-type]
     with pytest.raises(InvalidArgumentError, match="contexts"):
         l2d.probabilities([1, 2])  # type: ignore[list-item]
-    with pytest.raises(ValueError):  # all input errors are ValueErrors
+    with pytest.raises(ValueError, match="tornado"):  # all input errors are ValueErrors
         l2d.candidate("tornado")
 
 
