@@ -5,7 +5,7 @@ robot episode through ``LqMpc.rollout`` vs a numpy loop with the same precompute
 ``benches/compare_battery.py`` when present.
 
 Run: ``python benches/compare.py`` (or ``make bench``). Prints medians and ratios; the goals
-in the issue are >= 30x (DARE), >= 200x (rollout) and >= 1.7x (2 threads vs 1).
+(``docs/performance.md``) are >= 30x (DARE), >= 200x (rollout) and >= 1.7x (2 threads vs 1).
 """
 
 from __future__ import annotations

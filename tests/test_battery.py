@@ -18,7 +18,7 @@ CAP, PMAX, DT, ETA, LAM, RHO = 20.0, 5.0, 1.0, 0.92, 0.05, 1e-3
 
 def cvxpy_reference(h: int, soc: float, w: np.ndarray, prices: np.ndarray, *, cap: float = CAP, pmax: float = PMAX,
                     dt: float = DT, eta: float = ETA, lam: float = LAM, rho: float = RHO) -> tuple[float, np.ndarray]:
-    """DESIGN §5 written from the text, not from the Rust code: (optimal objective, u)."""
+    """The QP of docs/energy.md written from the text, not from the Rust code: (optimal objective, u)."""
     kappa = pmax * dt / cap
     u, g, e, x = cp.Variable(h), cp.Variable(h), cp.Variable(h), cp.Variable(h + 1)
     cons = [

@@ -1,4 +1,4 @@
-"""Theory mode (issue 5): gradients, the delayed update, the cost-gap identity, θ* in
+"""Theory mode (``docs/results-theory.md``): gradients, the delayed update, the cost-gap identity, θ* in
 hindsight, Theorem 1's bound and Corollary 1's constant, typed errors, the CLI."""
 
 from __future__ import annotations

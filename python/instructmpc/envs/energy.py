@@ -1,4 +1,4 @@
-"""Application 2 of the paper: building energy management with a battery and PV (DESIGN §5).
+"""Application 2 of the paper: building energy management with a battery and PV (``docs/energy.md``).
 
 Pieces (see ``docs/energy.md`` for every number and its source):
 
@@ -154,7 +154,7 @@ def hourly_days(series_30min) -> NDArray[np.float64]:
 # --------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Tariff:
-    """Guangdong peak/valley time-of-use tariff (DESIGN §5).
+    """Guangdong peak/valley time-of-use tariff (``docs/energy.md``, Data).
 
     ``flat`` is the absolute flat price (currency per kWh); peak = ``peak_ratio`` x flat,
     valley = ``valley_ratio`` x flat. Peak hours 10-12 and 14-19, valley 0-8, flat otherwise

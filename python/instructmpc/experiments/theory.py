@@ -1,4 +1,4 @@
-"""``instructmpc regret``: Theorem 1 and Corollary 1 measured (theory mode, issue 5).
+"""``instructmpc regret``: Theorem 1 and Corollary 1 measured (theory mode, ``docs/results-theory.md``).
 
 For each plant (the paper's robot plant and a random open-loop-stable system), each loss
 (tailored, MSE, MAE), each horizon rule (``k = ⌈log_{1/ρ} T⌉`` with ρ the spectral radius of

@@ -30,7 +30,7 @@ ADAPTER_META = "instructmpc_adapter.json"
 
 @dataclass(frozen=True)
 class DpoSettings:
-    """Settings of one DPO round (DESIGN §4 pitfalls are handled: fp32, no checkpointing, real LR).
+    """Settings of one DPO round (trl's pitfalls, ``docs/design.md``, are handled: fp32, no checkpointing, real LR).
 
     Attributes:
         learning_rate: AdamW learning rate for the LoRA weights.
