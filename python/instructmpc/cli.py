@@ -37,6 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
             continue
         module.register(sub)
     importlib.import_module("instructmpc.console").register(sub)  # the live operator console
+    importlib.import_module("instructmpc.serve_model").register(sub)  # llama-cpp-python's server
     return parser
 
 

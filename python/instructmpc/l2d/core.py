@@ -56,7 +56,9 @@ class LanguageToDistribution:
             :meth:`probabilities` follow this order.
         task: task description, the first line of every prompt.
         model: ``None`` (bundled SmolLM2-135M-Instruct), a local Hugging Face checkpoint directory
-            or ``.gguf`` file, or any object implementing :class:`ScoringBackend`.
+            or ``.gguf`` file, an ``http(s)://HOST:PORT/v1`` URL of an OpenAI-compatible server
+            (:class:`~instructmpc.l2d.served.ServedBackend`), or any object implementing
+            :class:`ScoringBackend`.
         examples: few-shot ``(context, scenario name)`` pairs placed before the query.
         batch_size: contexts per forward pass (Hugging Face backend).
         cache_size: number of contexts whose probabilities are cached (0 disables the cache).
@@ -114,6 +116,10 @@ class LanguageToDistribution:
         self.candidates: tuple[str, ...] = tuple(" " + n.strip() for n in self.names)
         if isinstance(model, ScoringBackend):
             self.backend: Any = model
+        elif isinstance(model, str) and model.lower().startswith(("http://", "https://")):
+            from .served import ServedBackend
+
+            self.backend = ServedBackend(model)
         else:
             from .hf import HFCausalLMBackend
 
@@ -200,7 +206,8 @@ class LanguageToDistribution:
             ``(B, S)`` float64, each row a probability vector in the scenarios' order.
 
         A scoring failure does not raise: the rows that could not be scored get the prior
-        (``fallback``) and a :class:`ScoringFallbackWarning` is emitted.
+        (``fallback``) and a :class:`ScoringFallbackWarning` is emitted — unless the backend
+        sets ``fail_loudly = True`` (a served model), whose errors are raised.
         """
         ctx = self._check_contexts(contexts)
         version = int(getattr(self.backend, "version", 0))
@@ -226,6 +233,8 @@ class LanguageToDistribution:
             except (KeyboardInterrupt, SystemExit, InvalidArgumentError):
                 raise
             except Exception as exc:
+                if getattr(self.backend, "fail_loudly", False):  # e.g. a served model: never a silent prior
+                    raise
                 self.stats["fallbacks"] += len(uniq)
                 warnings.warn(
                     f"L2D scoring failed ({type(exc).__name__}: {exc}); using the "
