@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import ipaddress
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+from ..finetune.dpo import DpoSettings
 from ..l2d.errors import InvalidArgumentError
 
 __all__ = ["APPS", "ConsoleConfig", "MAX_INSTRUCTION_CHARS", "is_loopback"]
@@ -42,9 +43,11 @@ class ConsoleConfig:
             one from the OS.
         threshold: new preference pairs per DPO round.
         horizon: MPC / scenario horizon k (steps).
-        T: steps per episode; the episode restarts with a new wind seed after ``T`` steps.
+        T: steps per episode (>= 26 + horizon); the episode restarts with a new wind seed after
+            ``T`` steps.
         training: ``"background"`` (DPO rounds in a worker thread; control keeps the previous
             adapter meanwhile) or ``"inline"``.
+        dpo: LoRA / DPO settings of one round.
         max_instruction_chars: instruction length limit (characters).
         instruction_rate: sustained POST requests per second allowed per client address.
         instruction_burst: POST requests a client may send at once before being limited.
@@ -68,6 +71,7 @@ class ConsoleConfig:
     horizon: int = 10
     T: int = 240
     training: str = "background"
+    dpo: DpoSettings = field(default_factory=DpoSettings)
     max_instruction_chars: int = MAX_INSTRUCTION_CHARS
     instruction_rate: float = 5.0
     instruction_burst: int = 20
@@ -93,6 +97,12 @@ class ConsoleConfig:
                 raise InvalidArgumentError(name, f"must be a positive int, got {v!r}")
         if self.horizon > self.T:
             raise InvalidArgumentError("horizon", f"must be <= T = {self.T}, got {self.horizon}")
+        # the scenario library is estimated from windows w_{t..t+k-1} of history episodes, so
+        # its gust scenarios exist only if gust steps (the first two: 20 and 25) start windows
+        if self.T < 26 + self.horizon:
+            raise InvalidArgumentError("T", f"must be >= {26 + self.horizon} (gust steps 20 and 25 plus the horizon), got {self.T}")
+        if self.history_episodes < 50:
+            raise InvalidArgumentError("history_episodes", f"must be >= 50 (every gust direction needs examples), got {self.history_episodes}")
         if not (0 < self.min_rate <= self.max_rate):
             raise InvalidArgumentError("min_rate", f"need 0 < min_rate <= max_rate, got {self.min_rate}, {self.max_rate}")
         if not (self.min_rate <= self.steps_per_second <= self.max_rate):
@@ -101,6 +111,8 @@ class ConsoleConfig:
             )
         if not (self.instruction_rate > 0):
             raise InvalidArgumentError("instruction_rate", f"must be > 0 requests/s, got {self.instruction_rate!r}")
+        if not isinstance(self.dpo, DpoSettings):
+            raise InvalidArgumentError("dpo", f"expected a DpoSettings, got {type(self.dpo).__name__}")
         if self.seed is not None and (not isinstance(self.seed, int) or self.seed < 0):
             raise InvalidArgumentError("seed", f"must be an int >= 0 or None, got {self.seed!r}")
 

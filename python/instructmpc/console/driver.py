@@ -185,6 +185,11 @@ class ConsoleDriver:
         finally:
             if loop is not None:
                 loop.close()
+                # close() loads a finished background round and may start the next one that is
+                # already due; wait for those too, so no training thread outlives the console
+                # (rounds are bounded: the store no longer grows)
+                while loop.training_in_progress:
+                    loop.close()
             with self._lock:
                 if self._status != "error":
                     self._status = "stopped"
@@ -210,7 +215,6 @@ class ConsoleDriver:
         import instructmpc as im
 
         from .._core import LqMpc
-        from ..finetune.dpo import DpoSettings
 
         cfg = self.config
         self._restore()
@@ -227,7 +231,7 @@ class ConsoleDriver:
             self.run_dir,
             threshold=cfg.threshold,
             rounds=None,
-            dpo=DpoSettings(),
+            dpo=cfg.dpo,
             training=cfg.training,
             episode_length=cfg.T,
         )
@@ -388,8 +392,11 @@ class ConsoleDriver:
         m/step², east/north) and ``context`` are those used at step ``t - 1``; positions are in
         metres (east, north); ``trail``/``classic_trail`` are ``(t+1, 2)``, ``path`` ``(T+1, 2)``.
         """
+        loop = self.loop
+        training = bool(loop.training_in_progress) if loop is not None else False  # live, also when paused
         with self._lock:
             out = self._step_view()
+            out["training"] = training
             out.update(
                 {
                     "scenarios": list(self.names),
@@ -463,16 +470,13 @@ class ConsoleDriver:
         env, t = self.env, self._t
         applied: dict[str, Any] | None = None
         with self._lock:
+            context, source = self._context, self._context_source
             if self._radar:
-                self._context, self._context_source = ep.radar[t], "radar"
+                context, source = ep.radar[t], "radar"
             elif self._pending is not None:
-                self._pending.update(status="applied", applied_step=t, applied_episode=ep.index)
-                applied = dict(self._pending)
-                self._context, self._context_source = self._pending["text"], "operator"
+                applied = self._pending
                 self._pending = None
-            context = self._context
-        if applied is not None:
-            self.publish({"type": "applied", "entry": applied})
+                context, source = applied["text"], "operator"
         x, xc = self._x, self._xc
         u = np.asarray(loop.act(x, context), dtype=np.float64)
         fc = loop.last_forecast
@@ -492,6 +496,10 @@ class ConsoleDriver:
         cost_c = self._classic_cost + stage_c + (float(xc_next @ self._P @ xc_next) if ended else 0.0)
         learning = self._learning_state()
         with self._lock:
+            # the context in force changes together with the probabilities it produced
+            self._context, self._context_source = context, source
+            if applied is not None:
+                applied.update(status="applied", applied_step=t, applied_episode=ep.index)
             self._x, self._xc, self._t = x_next, xc_next, t1
             self._steps_total += 1
             self._cost, self._classic_cost = cost, cost_c
@@ -502,6 +510,8 @@ class ConsoleDriver:
             self._wind_push = _xy(w[2:])
             self._learning = learning
             event = {"type": "step", **self._step_view()}
+        if applied is not None:
+            self.publish({"type": "applied", "entry": dict(applied)})
         self.publish(event)
         if ended:
             loop.end_episode()

@@ -56,6 +56,11 @@ def serve(config: ConsoleConfig, *, log_level: str = "info") -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from ..finetune.dpo import DpoSettings
+
+    dpo = DpoSettings() if args.dpo_steps is None else replace(DpoSettings(), max_steps=args.dpo_steps)
     cfg = ConsoleConfig(
         host=args.host,
         port=args.port,
@@ -66,6 +71,7 @@ def _run(args: argparse.Namespace) -> int:
         seed=args.seed,
         threshold=args.threshold,
         training=args.training,
+        dpo=dpo,
     )
     return serve(cfg, log_level=args.log_level)
 
@@ -83,5 +89,6 @@ def register(subparsers: Any) -> None:
     p.add_argument("--seed", type=int, default=None, help="wind seed of the first episode (default: random, or the saved one)")
     p.add_argument("--threshold", type=int, default=d.threshold, help=f"new pairs per DPO round (default {d.threshold})")
     p.add_argument("--training", choices=("background", "inline"), default=d.training, help="where DPO rounds run")
+    p.add_argument("--dpo-steps", type=int, default=None, help="optimizer steps per DPO round (default: DpoSettings' own)")
     p.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
     p.set_defaults(func=_run)

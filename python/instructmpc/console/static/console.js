@@ -1,6 +1,6 @@
 // InstructMPC operator console. Plain JS, no dependencies. Every piece of text that comes from
 // the server (instructions, contexts, radar reports, errors) is written with textContent, never
-// innerHTML, so an instruction like "<script>" is displayed, not parsed.
+// parsed as HTML, so an instruction like "<script>" is displayed as characters.
 "use strict";
 
 (() => {
