@@ -23,8 +23,16 @@ from typing import Any
 import numpy as np
 import pytest
 
-from instructmpc.envs.robot import COMPASS, HELD_OUT_FAMILIES, ROBOT_TASK, SCENARIO_NAMES, TRAIN_FAMILIES
-from instructmpc.envs.robot import _CALM_SENTENCES, _gust_sentence, few_shot_examples
+from instructmpc.envs.robot import (
+    _CALM_SENTENCES,
+    COMPASS,
+    HELD_OUT_FAMILIES,
+    ROBOT_TASK,
+    SCENARIO_NAMES,
+    TRAIN_FAMILIES,
+    _gust_sentence,
+    few_shot_examples,
+)
 from instructmpc.l2d import LanguageToDistribution, ScenarioLibrary, ScoringError
 from instructmpc.l2d.errors import InvalidArgumentError
 from instructmpc.l2d.served import (
@@ -39,7 +47,9 @@ from instructmpc.l2d.served import (
 )
 
 HAS_LLAMA = importlib.util.find_spec("llama_cpp") is not None
-needs_llama = pytest.mark.skipif(not HAS_LLAMA, reason="llama-cpp-python is not installed (pip install 'instructmpc[server]')")
+needs_llama = pytest.mark.skipif(
+    not HAS_LLAMA, reason="llama-cpp-python is not installed (pip install 'instructmpc[server]')"
+)
 
 
 def _library() -> ScenarioLibrary:
@@ -59,7 +69,10 @@ def robot_contexts(n: int, seed: int = 0) -> list[str]:
         fam = families[int(rng.integers(len(families)))]
         out.append(
             _gust_sentence(
-                fam, COMPASS[int(rng.integers(8))], ("light", "moderate", "strong")[int(rng.integers(3))], int(rng.integers(3))
+                fam,
+                COMPASS[int(rng.integers(8))],
+                ("light", "moderate", "strong")[int(rng.integers(3))],
+                int(rng.integers(3)),
             )
         )
     uniq = list(dict.fromkeys(out))
@@ -97,7 +110,8 @@ def test_server_errors_carry_url_and_reason_and_pickle() -> None:
         back = pickle.loads(pickle.dumps(err))
         assert type(back) is type(err) and str(back) == str(err) and back.url == err.url
     assert isinstance(errors[0], ConnectionError) and isinstance(errors[1], TimeoutError)
-    assert errors[2].status == 400 and errors[3].candidate == " calm"
+    assert isinstance(errors[2], ServerHTTPError) and errors[2].status == 400
+    assert isinstance(errors[3], CandidateMissingError) and errors[3].candidate == " calm"
 
 
 def test_refused_connection_is_typed_immediate_and_never_a_prior() -> None:
@@ -132,7 +146,12 @@ class _Scripted(BaseHTTPRequestHandler):
         self.wfile.write(body)
 
     def do_GET(self) -> None:
-        self._send(200, json.dumps({"object": "list", "data": [{"id": "m", "object": "model", "owned_by": "me", "permissions": []}]}).encode())
+        self._send(
+            200,
+            json.dumps(
+                {"object": "list", "data": [{"id": "m", "object": "model", "owned_by": "me", "permissions": []}]}
+            ).encode(),
+        )
 
     def do_POST(self) -> None:
         type(self).hits += 1
@@ -154,8 +173,12 @@ def scripted() -> Iterator[tuple[type[_Scripted], str]]:
         httpd.server_close()
 
 
-def _choice(top: dict[str, float]) -> dict[str, Any]:
-    return {"index": 0, "text": " calm", "logprobs": {"tokens": [" calm"], "token_logprobs": [-0.1], "top_logprobs": [top]}}
+def _choice(top: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "index": 0,
+        "text": " calm",
+        "logprobs": {"tokens": [" calm"], "token_logprobs": [-0.1], "top_logprobs": [top]},
+    }
 
 
 @pytest.mark.parametrize(

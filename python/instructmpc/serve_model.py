@@ -3,10 +3,8 @@
 By default it serves the bundled SmolLM2-135M-Instruct GGUF on ``127.0.0.1:8080``; the L2D
 then scores through it with ``model="http://127.0.0.1:8080/v1"``. The server comes with the
 ``server`` extra (``pip install "instructmpc[server]"``, which builds llama-cpp-python from
-source). The same server as a one-liner::
-
-    python -m llama_cpp.server --model "$(python -c 'from instructmpc.l2d.hf import bundled_gguf_path as p; print(p())')" \\
-        --host 127.0.0.1 --port 8080
+source). ``instructmpc serve-model --print-command`` prints the same server as a one-liner
+(``python -m llama_cpp.server --model <bundled GGUF> --host 127.0.0.1 --port 8080 ...``).
 
 :class:`LlamaServerProcess` starts, waits for, restarts (e.g. with a LoRA adapter) and stops
 such a server from Python; tests and :meth:`ServedBackend.load_adapter` use it.
@@ -120,7 +118,7 @@ def _require_llama_cpp() -> None:
 
         raise ModelLoadError(
             "llama_cpp",
-            "llama-cpp-python is not installed; `pip install \"instructmpc[server]\"` builds it (~10-20 min)",
+            'llama-cpp-python is not installed; `pip install "instructmpc[server]"` builds it (~10-20 min)',
             argument="model",
         )
 
@@ -138,7 +136,11 @@ class LlamaServerProcess:
     """
 
     def __init__(
-        self, settings: ServeSettings | None = None, *, log_path: str | os.PathLike[str] | None = None, ready_timeout: float = 120.0
+        self,
+        settings: ServeSettings | None = None,
+        *,
+        log_path: str | os.PathLike[str] | None = None,
+        ready_timeout: float = 120.0,
     ) -> None:
         self.settings = settings if settings is not None else ServeSettings()
         self.ready_timeout = float(ready_timeout)
@@ -183,7 +185,9 @@ class LlamaServerProcess:
             self.settings = replace(self.settings, port=free_port(self.settings.host))
         cmd = server_command(self.settings)
         self._log = open(self.log_path, "ab")  # noqa: SIM115 - kept open for the child's lifetime
-        self._proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+        self._proc = subprocess.Popen(
+            cmd, stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True
+        )
         deadline = time.monotonic() + self.ready_timeout
         probe = self.url.rsplit("/v1", 1)[0] + "/v1/models"
         while True:
@@ -270,10 +274,70 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument("--n-ctx", type=int, default=2048, help="context window in tokens")
     p.add_argument("--lora", default=None, help="LoRA adapter: a GGUF file, or a peft adapter directory (converted)")
     p.add_argument("--print-command", action="store_true", help="print the server's command line and exit")
+    p.add_argument(
+        "--bench", type=int, default=None, metavar="N",
+        help="instead of serving: start a server on a free port, score N robot contexts cold with it and with the"
+        " local backend, print contexts/s and their agreement as JSON",
+    )  # fmt: skip
+    p.add_argument("--concurrency", type=int, default=4, help="--bench: requests in flight")
     p.set_defaults(func=_run)
 
 
+def bench(n_contexts: int = 64, *, threads: int | None = 2, concurrency: int = 4) -> dict[str, Any]:
+    """Contexts/s of the served backend vs the local one on the same ``n_contexts`` distinct
+    robot contexts, each scored cold (empty L2D cache; the served run on a fresh server).
+
+    Returns a JSON-able dict: ``served_ctx_per_s``, ``local_ctx_per_s``, ``max_abs_dp`` (largest
+    probability difference), ``top1_agreement``, and the settings.
+    """
+    import numpy as np
+
+    from .envs import robot as R
+    from .l2d.core import LanguageToDistribution
+    from .l2d.hf import HFCausalLMBackend
+    from .l2d.served import ServedBackend, ServedSettings
+
+    if not isinstance(n_contexts, int) or n_contexts < 1:
+        raise InvalidArgumentError("bench", f"must be a positive int, got {n_contexts!r}")
+    env = R.RobotTracking()
+    lib = R.build_scenario_library(env, k=10, episodes=200, seed=12345)
+    rng = np.random.default_rng(42)
+    gen = R.RobotContextGenerator()
+    ctx: list[str] = []
+    while len(ctx) < n_contexts:
+        ctx = list(dict.fromkeys(ctx + gen.contexts(env.episode(rng), rng)))
+    ctx = ctx[:n_contexts]
+    out: dict[str, Any] = {"contexts": n_contexts, "threads": threads, "concurrency": concurrency}
+    out["loadavg_1min"] = os.getloadavg()[0]
+    local = LanguageToDistribution(lib, R.ROBOT_TASK, model=HFCausalLMBackend(None, num_threads=threads or "auto"))
+    local.probabilities(["warm-up"])  # prefix KV, lazy imports
+    local.clear_cache()
+    t0 = time.perf_counter()
+    p_loc = local.probabilities(ctx)
+    out["local_ctx_per_s"] = n_contexts / (time.perf_counter() - t0)
+    with LlamaServerProcess(ServeSettings(port=0, threads=threads)) as proc:
+        backend = ServedBackend(proc.url, ServedSettings(concurrency=concurrency))
+        served = LanguageToDistribution(lib, R.ROBOT_TASK, model=backend)
+        backend.probe()
+        t0 = time.perf_counter()
+        p_srv = served.probabilities(ctx)
+        out["served_ctx_per_s"] = n_contexts / (time.perf_counter() - t0)
+        out["served_mode"] = backend.mode_for(served.candidates)
+        out["served_requests"] = backend.stats["requests"]
+        backend.close()
+    out["max_abs_dp"] = float(np.abs(p_srv - p_loc).max())
+    out["top1_agreement"] = float(np.mean(p_srv.argmax(1) == p_loc.argmax(1)))
+    out["loadavg_1min_end"] = os.getloadavg()[0]
+    return out
+
+
 def _run(args: argparse.Namespace) -> int:
+    if args.bench is not None:
+        import json
+
+        _require_llama_cpp()
+        print(json.dumps(bench(args.bench, threads=args.threads or 2, concurrency=args.concurrency), indent=1))
+        return 0
     lora = args.lora
     if lora is not None and Path(lora).is_dir():
         from .finetune.gguf_lora import convert_lora_to_gguf

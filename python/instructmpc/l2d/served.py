@@ -34,7 +34,6 @@ import http.client
 import json
 import os
 import random
-import socket
 import threading
 import time
 import urllib.parse
@@ -305,11 +304,16 @@ class _Http:
             except ConnectionRefusedError as exc:
                 self._drop()
                 raise ServerUnreachableError(url, f"connection refused ({exc.strerror or exc})") from exc
-            except (TimeoutError, socket.timeout) as exc:
+            except TimeoutError as exc:  # socket.timeout is an alias
                 self._drop()
                 transient = ServerTimeoutError(url, f"no answer within {s.timeout:g} s")
                 cause: BaseException = exc
-            except (ConnectionResetError, ConnectionAbortedError, BrokenPipeError, http.client.RemoteDisconnected) as exc:
+            except (
+                ConnectionResetError,
+                ConnectionAbortedError,
+                BrokenPipeError,
+                http.client.RemoteDisconnected,
+            ) as exc:
                 self._drop()
                 if reused:  # a keep-alive connection the server had closed: reconnect at once
                     reused = False
@@ -453,7 +457,9 @@ class ServedBackend:
 
     def __init__(self, url: str, settings: ServedSettings | None = None, *, process: Any = None) -> None:
         if not is_server_url(url):
-            raise InvalidArgumentError("model", f"a served model's URL must start with http:// or https://, got {url!r}")
+            raise InvalidArgumentError(
+                "model", f"a served model's URL must start with http:// or https://, got {url!r}"
+            )
         parts = urllib.parse.urlsplit(url)
         if not parts.hostname:
             raise InvalidArgumentError("model", f"no host in {url!r}")
@@ -529,8 +535,16 @@ class ServedBackend:
 
     @property
     def version(self) -> int:
-        """Changes whenever scores may change: another model id, adapter, or :meth:`invalidate`."""
-        return zlib.crc32(f"{self.identifier}|{self._generation}".encode())
+        """Changes whenever scores may change: another model id, adapter, or :meth:`invalidate`.
+
+        It is a hash of :attr:`identifier` plus a counter; assigning a value sets the counter so
+        that reading gives that value back (until the identifier changes).
+        """
+        return zlib.crc32(self.identifier.encode()) + self._generation
+
+    @version.setter
+    def version(self, value: int) -> None:
+        self._generation = int(value) - zlib.crc32(self.identifier.encode())
 
     def invalidate(self) -> None:
         """Declare that the server's scores may have changed (new weights): bump :attr:`version`."""
@@ -592,9 +606,11 @@ class ServedBackend:
                 job()
             return
         if self._pool is None:
-            self._pool = ThreadPoolExecutor(max_workers=self.settings.concurrency, thread_name_prefix="instructmpc-served")
+            self._pool = ThreadPoolExecutor(
+                max_workers=self.settings.concurrency, thread_name_prefix="instructmpc-served"
+            )
         futures: list[Future[None]] = [self._pool.submit(job) for job in jobs]
-        done, pending = wait(futures, return_when=FIRST_EXCEPTION)
+        _, pending = wait(futures, return_when=FIRST_EXCEPTION)
         for f in pending:
             f.cancel()
         for f in futures:
@@ -731,7 +747,9 @@ class ServedBackend:
         return out
 
     # -- adapters -----------------------------------------------------------------------
-    def load_adapter(self, adapter_dir: str | os.PathLike[str], *, base_config: str | os.PathLike[str] | None = None) -> str:
+    def load_adapter(
+        self, adapter_dir: str | os.PathLike[str], *, base_config: str | os.PathLike[str] | None = None
+    ) -> str:
         """Make the server score with the LoRA adapter in ``adapter_dir`` (a peft directory,
         as :func:`instructmpc.finetune.dpo.save_adapter` writes).
 
@@ -789,7 +807,8 @@ class ServedBackend:
         if not match:
             raise AdapterUnsupportedError(
                 url,
-                f"llama.cpp's server loads LoRA files only at start-up; restart it with --lora {gguf}, or score locally",
+                f"llama.cpp's server loads LoRA files only at start-up; restart it with --lora {gguf},"
+                " or score locally",
             )
         scales = [{"id": a.get("id"), "scale": 1.0 if a in match else 0.0} for a in listed if isinstance(a, dict)]
         self._http.call("POST", "/lora-adapters", scales)
