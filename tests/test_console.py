@@ -92,7 +92,7 @@ def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
     run_dir = tmp_path_factory.mktemp("console-run")
     cfg = ConsoleConfig(
         run_dir=str(run_dir), steps_per_second=50.0, seed=SEED, T=T, threshold=6, max_subscribers=4,
-        dpo=DpoSettings(max_steps=2, batch_size=4), history_episodes=100,
+        dpo=DpoSettings(max_steps=2, batch_size=4), max_rounds=1, history_episodes=100,
     )  # fmt: skip
     app = create_app(cfg)
     with TestClient(app, base_url=BASE) as client:
@@ -309,6 +309,8 @@ def test_learning_state_and_control_during_a_background_round(console: Console) 
             wait_for(console.state, lambda x: x["steps_total"] > seen_training["steps_total"] + 3 or not x["training"], timeout=30)
         done = wait_for(console.state, lambda x: x["rounds"] >= 1 and not x["training"], timeout=180)
         assert done["pairs"] >= 6
+        time.sleep(1.0)
+        assert console.state()["rounds"] == 1 and not console.state()["training"]  # max_rounds=1
         assert (Path(done["run_dir"]) / "adapters" / "round-0001").is_dir()
     finally:
         console.post("/api/radar", {"enabled": False})

@@ -48,6 +48,8 @@ class ConsoleConfig:
         training: ``"background"`` (DPO rounds in a worker thread; control keeps the previous
             adapter meanwhile) or ``"inline"``.
         dpo: LoRA / DPO settings of one round.
+        max_rounds: stop fine-tuning after this many DPO rounds (``None``: a round every
+            ``threshold`` new pairs for as long as the console runs).
         max_instruction_chars: instruction length limit (characters).
         instruction_rate: sustained POST requests per second allowed per client address.
         instruction_burst: POST requests a client may send at once before being limited.
@@ -72,6 +74,7 @@ class ConsoleConfig:
     T: int = 240
     training: str = "background"
     dpo: DpoSettings = field(default_factory=DpoSettings)
+    max_rounds: int | None = None
     max_instruction_chars: int = MAX_INSTRUCTION_CHARS
     instruction_rate: float = 5.0
     instruction_burst: int = 20
@@ -111,6 +114,8 @@ class ConsoleConfig:
             )
         if not (self.instruction_rate > 0):
             raise InvalidArgumentError("instruction_rate", f"must be > 0 requests/s, got {self.instruction_rate!r}")
+        if self.max_rounds is not None and (not isinstance(self.max_rounds, int) or isinstance(self.max_rounds, bool) or self.max_rounds < 0):
+            raise InvalidArgumentError("max_rounds", f"must be None or an int >= 0, got {self.max_rounds!r}")
         if not isinstance(self.dpo, DpoSettings):
             raise InvalidArgumentError("dpo", f"expected a DpoSettings, got {type(self.dpo).__name__}")
         if self.seed is not None and (not isinstance(self.seed, int) or self.seed < 0):

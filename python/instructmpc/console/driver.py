@@ -230,7 +230,7 @@ class ConsoleDriver:
             l2d,
             self.run_dir,
             threshold=cfg.threshold,
-            rounds=None,
+            rounds=cfg.max_rounds,
             dpo=cfg.dpo,
             training=cfg.training,
             episode_length=cfg.T,

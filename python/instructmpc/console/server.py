@@ -72,6 +72,7 @@ def _run(args: argparse.Namespace) -> int:
         threshold=args.threshold,
         training=args.training,
         dpo=dpo,
+        max_rounds=args.max_rounds,
     )
     return serve(cfg, log_level=args.log_level)
 
@@ -89,6 +90,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--seed", type=int, default=None, help="wind seed of the first episode (default: random, or the saved one)")
     p.add_argument("--threshold", type=int, default=d.threshold, help=f"new pairs per DPO round (default {d.threshold})")
     p.add_argument("--training", choices=("background", "inline"), default=d.training, help="where DPO rounds run")
+    p.add_argument("--max-rounds", type=int, default=None, help="stop fine-tuning after this many DPO rounds (default: no limit)")
     p.add_argument("--dpo-steps", type=int, default=None, help="optimizer steps per DPO round (default: DpoSettings' own)")
     p.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
     p.set_defaults(func=_run)
