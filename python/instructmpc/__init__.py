@@ -28,12 +28,18 @@ from .errors import (
 )
 
 if TYPE_CHECKING:
+    from .finetune.dpo import DpoSettings
     from .l2d import LanguageToDistribution, ScenarioLibrary
+    from .loop import Forecast, InstructMPC, JointL2D
 
 # Names resolved on first use (they pull in the language-model stack lazily).
 _LAZY = {
     "LanguageToDistribution": "instructmpc.l2d",
     "ScenarioLibrary": "instructmpc.l2d",
+    "InstructMPC": "instructmpc.loop",
+    "JointL2D": "instructmpc.loop",
+    "Forecast": "instructmpc.loop",
+    "DpoSettings": "instructmpc.finetune.dpo",
 }
 
 
@@ -56,6 +62,10 @@ __all__ = [
     "zero_predictions",
     "LanguageToDistribution",
     "ScenarioLibrary",
+    "InstructMPC",
+    "JointL2D",
+    "Forecast",
+    "DpoSettings",
     "MpcError",
     "ShapeError",
     "NonFiniteError",

@@ -1,0 +1,185 @@
+"""DPO rounds of the closed loop: which pairs a round uses, and where it runs.
+
+A round fine-tunes every module with pairs on the pairs chosen by :func:`select_pairs` (the
+whole store, or its ``replay`` most recent pairs; optionally class-balanced over the chosen
+scenario), the reference model being the model at the round's start (the DPO engines of
+:mod:`instructmpc.finetune.dpo`). The new adapter is written atomically to
+``run_dir/adapters/round-NNNN``.
+
+- ``inline``: the round runs inside :meth:`InstructMPC.observe`, so the experiment is
+  deterministic (the next ``act`` uses the new adapter).
+- ``background``: a worker thread trains a *copy* of the model while ``act`` keeps answering with
+  the previous adapter; when the round is finished, the next ``act`` loads the new adapter (a
+  LoRA weight swap, about one scoring call's time) and drops the cached probabilities.
+"""
+
+from __future__ import annotations
+
+import copy
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..finetune.dpo import DpoSettings
+from ..finetune.pairs import PreferencePair
+
+__all__ = ["BackgroundTrainer", "RoundResult", "run_round", "select_pairs"]
+
+
+def select_pairs(
+    pairs: Sequence[PreferencePair], *, replay: int | None, balance: bool, limit: int | None, seed: int
+) -> list[PreferencePair]:
+    """The pairs one round trains on.
+
+    Args:
+        pairs: the store, oldest first.
+        replay: keep only the ``replay`` most recent pairs (``None``: all).
+        balance: draw round-robin over the chosen scenario so that a frequent class (``calm``)
+            cannot drown the rare ones: every class contributes equally until it runs out.
+        limit: at most this many pairs (``None``: no cap).
+        seed: shuffling seed.
+    """
+    pool = list(pairs)[-replay:] if replay else list(pairs)
+    rng = np.random.default_rng(seed)
+    if not balance:
+        idx = rng.permutation(len(pool))
+        chosen = [pool[i] for i in idx]
+        return chosen[:limit] if limit is not None else chosen
+    by_class: dict[str, list[PreferencePair]] = {}
+    for p in pool:
+        by_class.setdefault(p.chosen, []).append(p)
+    queues = [[cls_pairs[i] for i in rng.permutation(len(cls_pairs))] for _, cls_pairs in sorted(by_class.items())]
+    out: list[PreferencePair] = []
+    cap = len(pool) if limit is None else min(limit, len(pool))
+    while len(out) < cap:
+        for q in queues:
+            if q and len(out) < cap:
+                out.append(q.pop())
+    order = rng.permutation(len(out))  # shuffle across classes (no runs of one class; docs/design.md, DPO)
+    return [out[i] for i in order]
+
+
+class RoundResult:
+    """What one round produced: its index, per-module metrics and the adapter directory."""
+
+    def __init__(self, round_index: int, metrics: dict[str, Any], adapter: Path | None, seconds: float) -> None:
+        self.round_index = round_index
+        self.metrics = metrics
+        self.adapter = adapter
+        self.seconds = seconds
+
+
+def run_round(
+    modules: dict[str, Any],
+    stores: dict[str, Any],
+    settings: DpoSettings,
+    *,
+    round_index: int,
+    replay: int | None,
+    balance: bool,
+    adapter_dir: Path | None,
+    pairs_total: int,
+) -> RoundResult:
+    """Train every module that has pairs (in place, on the modules' shared backend), then save
+    the adapter to ``adapter_dir`` (if given). Returns the round's result."""
+    from ..finetune.dpo import dpo_round, save_adapter
+
+    t0 = time.perf_counter()
+    metrics: dict[str, Any] = {}
+    backend = None
+    for name, module in modules.items():
+        chosen = select_pairs(
+            stores[name].pairs(),
+            replay=replay,
+            balance=balance,
+            limit=settings.max_pairs,
+            seed=settings.seed + round_index,
+        )
+        if not chosen:
+            continue
+        m = dpo_round(module, chosen, settings, round_index=round_index, pairs_in_store=len(stores[name]))
+        metrics[name or "l2d"] = asdict(m)
+        backend = module.backend
+    seconds = time.perf_counter() - t0
+    path = None
+    if adapter_dir is not None and backend is not None:
+        meta = {"round": round_index, "pairs_in_store": pairs_total, "seconds": seconds, "metrics": metrics}
+        path = save_adapter(backend, adapter_dir, meta)
+    return RoundResult(round_index, metrics, path, seconds)
+
+
+def _training_copy(modules: dict[str, Any]) -> dict[str, Any]:
+    """Shallow copies of the modules sharing one deep copy of their backend's model."""
+    src = next(iter(modules.values())).backend
+    backend = copy.copy(src)
+    backend.model = copy.deepcopy(src.model)
+    backend.invalidate()
+    out = {}
+    for name, m in modules.items():
+        c = copy.copy(m)
+        c.backend = backend
+        c._cache = OrderedDict()  # the copy must not write into the live module's cache
+        out[name] = c
+    return out
+
+
+class BackgroundTrainer:
+    """Runs one round at a time in a daemon thread on a copy of the model."""
+
+    def __init__(self) -> None:
+        self._thread: threading.Thread | None = None
+        self._result: RoundResult | None = None
+        self._error: BaseException | None = None
+        self._lock = threading.Lock()
+
+    @property
+    def busy(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def start(self, modules: dict[str, Any], stores: dict[str, Any], settings: DpoSettings, **kw: Any) -> None:
+        """Start a round (the stores' pairs are snapshotted now)."""
+        frozen = {name: _Snapshot(s.pairs()) for name, s in stores.items()}
+
+        def work() -> None:
+            try:
+                # the copy is made here, not in the caller, so that act() is not held up; the
+                # live model only runs forward passes while a round is in progress (read-only)
+                res = run_round(_training_copy(modules), frozen, settings, **kw)
+                with self._lock:
+                    self._result = res
+            except BaseException as exc:
+                with self._lock:
+                    self._error = exc
+
+        self._thread = threading.Thread(target=work, name=f"instructmpc-dpo-round-{kw.get('round_index')}", daemon=True)
+        self._thread.start()
+
+    def poll(self) -> tuple[RoundResult | None, BaseException | None]:
+        """The finished round's result or error (each returned once), else ``(None, None)``."""
+        with self._lock:
+            res, err = self._result, self._error
+            self._result = self._error = None
+        return res, err
+
+    def join(self, timeout: float | None = None) -> None:
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+
+class _Snapshot:
+    """A frozen list of pairs with the store interface :func:`run_round` uses."""
+
+    def __init__(self, pairs: list[PreferencePair]) -> None:
+        self._pairs = pairs
+
+    def pairs(self) -> list[PreferencePair]:
+        return list(self._pairs)
+
+    def __len__(self) -> int:
+        return len(self._pairs)
