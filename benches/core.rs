@@ -1,7 +1,9 @@
 //! Criterion benchmarks of the control core: DARE (4x4 robot, 30x30 random), `act` with
-//! k = 10, and one robot episode (T = 240, k = 10).
+//! k = 10, one robot episode (T = 240, k = 10), and the battery QP (one solve, h = 24; the
+//! two-stage scenario solve, S = 12, h = 24), with the experiment's battery.
 
 use criterion::{criterion_group, criterion_main, Criterion};
+use mpc_core::battery::{BatteryMpc, BatteryOptions, BatteryParams};
 use mpc_core::{solve_dare, LqMpc};
 use nalgebra::{DMatrix, DVector};
 use std::hint::black_box;
@@ -58,5 +60,31 @@ fn benches(c: &mut Criterion) {
     });
 }
 
-criterion_group!(core, benches);
+fn battery(c: &mut Criterion) {
+    let h = 24;
+    let params = BatteryParams::with_options(h as i64, 20.0, 5.0, BatteryOptions::default()).unwrap();
+    let tariff: Vec<f64> = (0..h)
+        .map(|t| match t {
+            0..=7 => 0.247,
+            10 | 11 | 14..=18 => 1.105,
+            _ => 0.65,
+        })
+        .collect();
+    let w: Vec<f64> = noise(h, 6).iter().map(|v| 0.12 * v - 0.05).collect();
+    let mut mpc = BatteryMpc::new(params).unwrap();
+    c.bench_function("battery_solve_h24", |bch| {
+        bch.iter(|| mpc.solve(black_box(0.4), &w, &tariff).unwrap())
+    });
+    let s = 12;
+    let w_scen: Vec<f64> = noise(s * h, 7).iter().map(|v| 0.15 * v - 0.04).collect();
+    let weights: Vec<f64> = noise(s, 8).iter().map(|v| 1.2 + v).collect();
+    c.bench_function("battery_scenarios_s12_h24", |bch| {
+        bch.iter(|| {
+            mpc.solve_scenarios(black_box(0.4), &w_scen, s, &weights, &tariff)
+                .unwrap()
+        })
+    });
+}
+
+criterion_group!(core, benches, battery);
 criterion_main!(core);

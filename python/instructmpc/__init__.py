@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-from ._core import BatteryMpc, BatteryPlan, LqMpc, RolloutResult, __version__, solve_dare
+from ._core import BatteryMpc, BatteryPlan, BatteryScenarioPlan, LqMpc, RolloutResult, __version__, solve_dare
 from .control import perfect_predictions, zero_predictions
 from .errors import (
     ConvergenceError,
@@ -58,6 +58,7 @@ __all__ = [
     "RolloutResult",
     "BatteryMpc",
     "BatteryPlan",
+    "BatteryScenarioPlan",
     "perfect_predictions",
     "zero_predictions",
     "LanguageToDistribution",

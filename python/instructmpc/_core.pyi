@@ -5,7 +5,16 @@ from typing import Optional, final
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["solve_dare", "LqMpc", "RolloutResult", "BatteryMpc", "BatteryPlan", "TheoryCore", "__version__"]
+__all__ = [
+    "solve_dare",
+    "LqMpc",
+    "RolloutResult",
+    "BatteryMpc",
+    "BatteryPlan",
+    "BatteryScenarioPlan",
+    "TheoryCore",
+    "__version__",
+]
 
 __version__: str
 
@@ -106,7 +115,7 @@ class BatteryPlan:
 
 @final
 class BatteryMpc:
-    """Constrained battery MPC (DESIGN §5): a QP built once in Clarabel, updated in place per solve.
+    """Constrained battery MPC: a QP built once in Clarabel, updated in place per solve (docs/energy.md).
 
     Units: capacity_kwh (kWh), max_power_kw (kW), dt_h (h), efficiency (-), spill_penalty
     (currency per unit of SoC spilled), regularization (currency, weight of u^2).
@@ -140,24 +149,76 @@ class BatteryMpc:
     @property
     def regularization(self) -> float: ...
     @property
+    def max_iter(self) -> int: ...
+    @property
     def kappa(self) -> float:
         """P_max dt / E_cap."""
     def reset(self) -> None:
         """Forget the previous plan (a failed solve then falls back to u = 0)."""
     def solve(self, soc: float, w_hat: ArrayLike, prices: ArrayLike) -> BatteryPlan:
         """Plan at SoC ``soc`` with predictions ``w_hat`` (h,) in SoC units and ``prices`` (h,) per kWh."""
+    def solve_scenarios(self, soc: float, w_scen: ArrayLike, weights: ArrayLike, prices: ArrayLike) -> BatteryScenarioPlan:
+        """Two-stage plan over scenarios ``w_scen`` (S, h) with weights (S,) (normalised) and a
+        shared first charging rate; minimises the expected objective. S = 1 equals ``solve``."""
+
+@final
+class BatteryScenarioPlan:
+    """The plan of :meth:`BatteryMpc.solve_scenarios`: shared ``u0``, per-scenario recourse rows."""
+
+    @property
+    def u0(self) -> float:
+        """Shared first grid-charging rate in [0, 1]: the decision to apply now."""
+    @property
+    def cost(self) -> float:
+        """Expected objective ``weights @ scenario_costs``."""
+    @property
+    def weights(self) -> NDArray[np.float64]:
+        """(S,) normalised weights (sum 1)."""
+    @property
+    def u(self) -> NDArray[np.float64]:
+        """(S, h) per-scenario charging rates; column 0 is ``u0``."""
+    @property
+    def soc(self) -> NDArray[np.float64]:
+        """(S, h+1) per-scenario planned SoC; column 0 is the measured SoC."""
+    @property
+    def grid_serve(self) -> NDArray[np.float64]:
+        """(S, h) per-scenario grid-serve (SoC units)."""
+    @property
+    def spill(self) -> NDArray[np.float64]:
+        """(S, h) per-scenario spill (SoC units)."""
+    @property
+    def scenario_costs(self) -> NDArray[np.float64]:
+        """(S,) per-scenario objective J_s."""
+    @property
+    def status(self) -> str:
+        """'solved', 'almost_solved', 'fallback_shifted' or 'fallback_zero'."""
+    @property
+    def solver_status(self) -> str:
+        """Clarabel's own status."""
+    @property
+    def iterations(self) -> int: ...
+    @property
+    def is_fallback(self) -> bool:
+        """True when the solver failed and the safe fallback plan was returned."""
 
 # ---------------------------------------------------------------------------- theory mode
 @final
 class TheoryCore:
-    """Closed-form LQ MPC with the theory-mode kernels (Theorem 1 / Corollary 1).
+    """The theory-mode kernels (Theorem 1 / Corollary 1) over a closed-form LQ MPC.
 
-    Built from the same (A, B, Q, R, horizon) as :class:`LqMpc`. The affine L2D is
+    ``TheoryCore.from_mpc(mpc)`` shares an existing :class:`LqMpc` (one DARE solve);
+    ``TheoryCore(A, B, Q, R, horizon)`` builds its own. The affine L2D is
     ``ŵ_{t+j|t} = Σ_i φ_{t,i} θ[i, j, :]`` with θ of shape (p, k, n).
     """
 
     def __new__(cls, A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike, horizon: int) -> "TheoryCore":
-        """Solves the DARE and precomputes (F')^j P, j < k."""
+        """Builds its own :class:`LqMpc` (DARE solve, gains); see ``from_mpc`` to share one."""
+    @staticmethod
+    def from_mpc(mpc: LqMpc) -> "TheoryCore":
+        """A core over ``mpc``'s gains (no second DARE solve); ``core.mpc is mpc``."""
+    @property
+    def mpc(self) -> LqMpc:
+        """The controller whose gains this core uses."""
     @property
     def horizon(self) -> int: ...
     @property

@@ -3,9 +3,22 @@
 Every error raised by the Rust core is an instance of one of these; each variant of the Rust
 error enum has its own class. Input errors also derive from :class:`ValueError`, so
 ``except ValueError`` keeps working for callers that do not know this package.
+
+One constructor convention for every error class of the package (this module and
+:mod:`instructmpc.l2d.errors`)::
+
+    Cls(argument, message, *details)
+
+``argument`` names the offending argument (``None`` when there is none), ``message`` says what
+is wrong with it, and ``details`` are the class's own structured fields (``index`` of
+:class:`NonFiniteError`, ``residual`` of :class:`NotStabilizableError`, ...), positional or by
+keyword. All of them become attributes (``err.argument``, ``err.message``, ``err.index``, ...).
+The one-string form ``Cls(message)`` is accepted too and gives ``argument = None``.
 """
 
 from __future__ import annotations
+
+from typing import Any, Optional
 
 __all__ = [
     "MpcError",
@@ -22,7 +35,44 @@ __all__ = [
 ]
 
 
-class MpcError(Exception):
+class _StructuredError(Exception):
+    """Shared base of :class:`MpcError` and :class:`instructmpc.l2d.errors.L2DError`: the
+    ``Cls(argument, message)`` constructor and the ``argument`` / ``message`` attributes.
+
+    Attributes:
+        argument: name of the offending argument, or ``None``.
+        message: what is wrong, without the argument's name.
+    """
+
+    argument: Optional[str]
+    message: str
+
+    def __init__(self, argument: Optional[str], message: Optional[str] = None) -> None:
+        if message is None:  # the one-string form Cls(message)
+            argument, message = None, "" if argument is None else str(argument)
+        self.argument = argument
+        self.message = message
+        super().__init__(self._text())
+
+    def _text(self) -> str:
+        """The ``str()`` of the error (computed once, stored as ``args[0]``)."""
+        return f"{self.argument}: {self.message}" if self.argument else self.message
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        # Rebuild through the constructor with the stored fields (pickling across processes).
+        return (_rebuild, (type(self), dict(self.__dict__)))
+
+
+def _rebuild(cls: type[_StructuredError], state: dict[str, Any]) -> _StructuredError:
+    """Unpickling helper of :class:`_StructuredError`: the instance without ``__init__``, its
+    fields and ``args`` restored."""
+    err = cls.__new__(cls)
+    err.__dict__.update(state)
+    Exception.__init__(err, err._text())
+    return err
+
+
+class MpcError(_StructuredError):
     """Base class of every error raised by instructmpc's control core."""
 
 
@@ -31,7 +81,15 @@ class ShapeError(MpcError, ValueError):
 
 
 class NonFiniteError(MpcError, ValueError):
-    """An array holds NaN or infinity."""
+    """An array holds NaN or infinity.
+
+    Attributes:
+        index: flat (C-order) index of the first non-finite entry, if known.
+    """
+
+    def __init__(self, argument: Optional[str], message: Optional[str] = None, index: Optional[int] = None) -> None:
+        self.index = index
+        super().__init__(argument, message)
 
 
 class NotPositiveDefiniteError(MpcError, ValueError):
@@ -39,7 +97,15 @@ class NotPositiveDefiniteError(MpcError, ValueError):
 
 
 class InvalidHorizonError(MpcError, ValueError):
-    """A prediction horizon below 1."""
+    """A prediction horizon below 1.
+
+    Attributes:
+        value: the rejected horizon, if known.
+    """
+
+    def __init__(self, argument: Optional[str], message: Optional[str] = None, value: Optional[int] = None) -> None:
+        self.value = value
+        super().__init__(argument, message)
 
 
 class InvalidParameterError(MpcError, ValueError):
@@ -47,15 +113,55 @@ class InvalidParameterError(MpcError, ValueError):
 
 
 class NotStabilizableError(MpcError, ValueError):
-    """The Riccati equation has no stabilizing solution for these (A, B, Q, R)."""
+    """The Riccati equation has no stabilizing solution for these (A, B, Q, R).
+
+    Attributes:
+        residual: relative residual of the best candidate solution, if one was computed.
+        spectral_radius: spectral radius of A - BK at that candidate (>= 1: not stabilizing).
+    """
+
+    def __init__(
+        self,
+        argument: Optional[str],
+        message: Optional[str] = None,
+        residual: Optional[float] = None,
+        spectral_radius: Optional[float] = None,
+    ) -> None:
+        self.residual = residual
+        self.spectral_radius = spectral_radius
+        super().__init__(argument, message)
 
 
 class ConvergenceError(MpcError, RuntimeError):
-    """An iterative method stopped before reaching its tolerance."""
+    """An iterative method stopped before reaching its tolerance.
+
+    Attributes:
+        iterations: iterations done, if known.
+        residual: the last relative change (the convergence measure), if known.
+    """
+
+    def __init__(
+        self,
+        argument: Optional[str],
+        message: Optional[str] = None,
+        iterations: Optional[int] = None,
+        residual: Optional[float] = None,
+    ) -> None:
+        self.iterations = iterations
+        self.residual = residual
+        super().__init__(argument, message)
 
 
 class SolverError(MpcError, RuntimeError):
-    """The QP solver failed; the documented fallback plan was used."""
+    """The QP solver failed; the documented fallback plan was used.
+
+    Attributes:
+        status: the solver's own status string, if known.
+    """
+
+    def __init__(self, argument: Optional[str], message: Optional[str] = None, status: Optional[str] = None) -> None:
+        self.status = status
+        super().__init__(argument, message)
 
 
 class InternalError(MpcError, RuntimeError):

@@ -146,7 +146,8 @@ fn newton_refine(
         return p;
     };
     for _ in 0..4 {
-        if !(res_norm > 1e-15) {
+        // NaN stops the polishing too
+        if res_norm.is_nan() || res_norm <= 1e-15 {
             break;
         }
         let s = symmetrize(&(r + b.transpose() * &p * b));
@@ -217,14 +218,14 @@ pub fn solve_dare(a: &DMatrix<f64>, b: &DMatrix<f64>, q: &DMatrix<f64>, r: &DMat
     let (residual, k) =
         dare_residual(a, b, q, r, &p).ok_or_else(|| not_stab("R + B'PB is not positive definite at the computed P"))?;
     let rho = spectral_radius(&(a - b * &k)).unwrap_or(f64::NAN);
-    if !(rho < 1.0) {
+    if rho.is_nan() || rho >= 1.0 {
         return Err(MpcError::NotStabilizable {
             msg: "A - BK is not stable at the computed P (is (A, B) stabilizable and (A, Q^1/2) detectable?)".into(),
             residual,
             spectral_radius: rho,
         });
     }
-    if !(residual <= RESIDUAL_TOL) {
+    if residual.is_nan() || residual > RESIDUAL_TOL {
         if !converged {
             return Err(MpcError::NoConvergence {
                 method: "structured doubling (DARE)".into(),

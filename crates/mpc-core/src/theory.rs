@@ -630,11 +630,8 @@ mod tests {
                 let h = k.min(steps - t);
                 let mut wh = vec![0.0; k * n];
                 mpc.predict_into(&phi[t * p..(t + 1) * p], &thetas[t], h, &mut wh);
-                for i in 0..k * n {
-                    assert!(
-                        (wh[i] - run.w_hat[t * k * n + i]).abs() <= 1e-13,
-                        "{kind:?} t={t} i={i}"
-                    );
+                for (i, &v) in wh.iter().enumerate() {
+                    assert!((v - run.w_hat[t * k * n + i]).abs() <= 1e-13, "{kind:?} t={t} i={i}");
                 }
             }
             let last = &thetas[steps];

@@ -1,10 +1,16 @@
 """Typed exceptions and warnings of the L2D module.
 
 Input errors derive from :class:`ValueError` and name the offending argument, so callers
-can catch either the specific class or plain ``ValueError``.
+can catch either the specific class or plain ``ValueError``. The constructor convention is the
+package's one (see :mod:`instructmpc.errors`): ``Cls(argument, message, *details)``, every
+field an attribute (``err.argument``, ``err.message``, ...).
 """
 
 from __future__ import annotations
+
+from typing import Optional
+
+from ..errors import _StructuredError
 
 __all__ = [
     "L2DError",
@@ -16,20 +22,20 @@ __all__ = [
 ]
 
 
-class L2DError(Exception):
+class L2DError(_StructuredError):
     """Base class of every error raised by :mod:`instructmpc.l2d`."""
 
 
 class InvalidArgumentError(L2DError, ValueError):
-    """An argument has the wrong type, shape or value.
+    """An argument has the wrong type, shape or value: ``InvalidArgumentError(argument, message)``.
 
     Attributes:
         argument: name of the offending argument.
+        message: what is wrong with it.
     """
 
-    def __init__(self, argument: str, message: str) -> None:
-        self.argument = argument
-        super().__init__(f"invalid argument `{argument}`: {message}")
+    def _text(self) -> str:
+        return f"invalid argument `{self.argument}`: {self.message}" if self.argument else self.message
 
 
 class ScenarioError(InvalidArgumentError):
@@ -37,15 +43,22 @@ class ScenarioError(InvalidArgumentError):
 
 
 class ModelLoadError(L2DError, OSError):
-    """A language model (or tokenizer, or adapter) could not be loaded.
+    """A language model (or tokenizer, or adapter) could not be loaded:
+    ``ModelLoadError(path, message, argument=None)`` — the thing that failed is a file, so the
+    path takes the first slot; ``argument`` optionally names the argument that gave it.
 
     Attributes:
         path: the path (or identifier) that failed to load.
+        message: why.
+        argument: the argument that named the path, if given.
     """
 
-    def __init__(self, path: str, reason: str) -> None:
+    def __init__(self, path: str, message: Optional[str] = None, argument: Optional[str] = None) -> None:
         self.path = path
-        super().__init__(f"could not load language model from {path!r}: {reason}")
+        super().__init__(argument, "" if message is None else message)
+
+    def _text(self) -> str:
+        return f"could not load language model from {self.path!r}: {self.message}"
 
 
 class ScoringError(L2DError, RuntimeError):

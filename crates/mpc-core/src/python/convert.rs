@@ -1,5 +1,6 @@
 //! Shared binding plumbing: numpy input → float64 buffers (any dtype that is real, any
-//! strides), shape checks naming the argument, MpcError → the matching Python exception class,
+//! strides), shape checks naming the argument, `impl From<MpcError> for PyErr` (each variant its
+//! own Python class, imported once),
 //! and running a closure with the GIL released and panics caught.
 
 use std::borrow::Cow;
@@ -10,33 +11,49 @@ use numpy::ndarray::{Array1, Array2, Array3};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyArray3, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 
-/// The Python exception class (in `instructmpc.errors`) of each error variant.
-fn class_name(e: &MpcError) -> &'static str {
-    match e {
-        MpcError::Shape { .. } => "ShapeError",
-        MpcError::NonFinite { .. } => "NonFiniteError",
-        MpcError::NotPositiveDefinite { .. } => "NotPositiveDefiniteError",
-        MpcError::InvalidHorizon { .. } => "InvalidHorizonError",
-        MpcError::InvalidParameter { .. } => "InvalidParameterError",
-        MpcError::Overflow { .. } => "NumericalOverflowError",
-        MpcError::NotStabilizable { .. } => "NotStabilizableError",
-        MpcError::NoConvergence { .. } => "ConvergenceError",
-        MpcError::Solver { .. } => "SolverError",
-        MpcError::Internal(_) => "InternalError",
-    }
+// The Python classes of `instructmpc.errors`, imported once (on first use) and cached.
+mod exc {
+    pyo3::import_exception!(instructmpc.errors, ShapeError);
+    pyo3::import_exception!(instructmpc.errors, NonFiniteError);
+    pyo3::import_exception!(instructmpc.errors, NotPositiveDefiniteError);
+    pyo3::import_exception!(instructmpc.errors, InvalidHorizonError);
+    pyo3::import_exception!(instructmpc.errors, InvalidParameterError);
+    pyo3::import_exception!(instructmpc.errors, NumericalOverflowError);
+    pyo3::import_exception!(instructmpc.errors, NotStabilizableError);
+    pyo3::import_exception!(instructmpc.errors, ConvergenceError);
+    pyo3::import_exception!(instructmpc.errors, SolverError);
+    pyo3::import_exception!(instructmpc.errors, InternalError);
 }
 
-/// Converts an `MpcError` into an instance of its Python class.
-pub fn to_pyerr(py: Python<'_>, e: MpcError) -> PyErr {
-    let msg = e.to_string();
-    let made = py
-        .import("instructmpc.errors")
-        .and_then(|m| m.getattr(class_name(&e)))
-        .and_then(|cls| cls.call1((msg.clone(),)));
-    match made {
-        Ok(inst) => PyErr::from_value(inst),
-        // Only when the package's errors module cannot be imported at all.
-        Err(_) => pyo3::exceptions::PyValueError::new_err(msg),
+/// Each variant becomes an instance of its own class, built lazily (when raised) with the
+/// package's constructor convention `Cls(argument, message, *details)`: `argument` the name of
+/// the offending argument (`None` when there is none), `message` without that name, then the
+/// structured details (`index`, `value`, `residual`, ...).
+impl From<MpcError> for PyErr {
+    fn from(e: MpcError) -> PyErr {
+        let whole = e.to_string();
+        match e {
+            MpcError::Shape { arg, msg } => exc::ShapeError::new_err((arg, msg)),
+            MpcError::NonFinite { arg, index } => {
+                exc::NonFiniteError::new_err((arg, format!("contains NaN or inf at flat index {index}"), index))
+            }
+            MpcError::NotPositiveDefinite { arg, msg } => exc::NotPositiveDefiniteError::new_err((arg, msg)),
+            MpcError::InvalidHorizon { arg, value } => {
+                exc::InvalidHorizonError::new_err((arg, format!("horizon must be >= 1, got {value}"), value))
+            }
+            MpcError::InvalidParameter { arg, msg } => exc::InvalidParameterError::new_err((arg, msg)),
+            MpcError::Overflow { arg, msg } => exc::NumericalOverflowError::new_err((arg, msg)),
+            MpcError::NotStabilizable {
+                residual,
+                spectral_radius,
+                ..
+            } => exc::NotStabilizableError::new_err((None::<String>, whole, residual, spectral_radius)),
+            MpcError::NoConvergence { iterations, change, .. } => {
+                exc::ConvergenceError::new_err((None::<String>, whole, iterations, change))
+            }
+            MpcError::Solver { status } => exc::SolverError::new_err((None::<String>, whole, status)),
+            MpcError::Internal(_) => exc::InternalError::new_err((None::<String>, whole)),
+        }
     }
 }
 
@@ -49,26 +66,20 @@ where
     let out = py.detach(|| catch_unwind(AssertUnwindSafe(f)));
     match out {
         Ok(Ok(v)) => Ok(v),
-        Ok(Err(e)) => Err(to_pyerr(py, e)),
+        Ok(Err(e)) => Err(e.into()),
         Err(payload) => {
             let what = payload
                 .downcast_ref::<&str>()
                 .map(|s| s.to_string())
                 .or_else(|| payload.downcast_ref::<String>().cloned())
                 .unwrap_or_else(|| "panic".to_string());
-            Err(to_pyerr(py, MpcError::Internal(what)))
+            Err(MpcError::Internal(what).into())
         }
     }
 }
 
-pub fn shape_err(py: Python<'_>, arg: &str, msg: impl Into<String>) -> PyErr {
-    to_pyerr(
-        py,
-        MpcError::Shape {
-            arg: arg.to_string(),
-            msg: msg.into(),
-        },
-    )
+pub fn shape_err(arg: &str, msg: impl Into<String>) -> PyErr {
+    MpcError::shape(arg, msg).into()
 }
 
 /// A float64 view of any array-like: float64 input is borrowed, anything real is converted.
@@ -80,21 +91,15 @@ pub fn readonly<'py>(obj: &Bound<'py, PyAny>, arg: &str) -> PyResult<PyReadonlyA
     let np = py.import("numpy")?;
     let arr = np
         .call_method1("asarray", (obj,))
-        .map_err(|e| shape_err(py, arg, format!("cannot be converted to an array: {e}")))?;
+        .map_err(|e| shape_err(arg, format!("cannot be converted to an array: {e}")))?;
     let kind: String = arr.getattr("dtype")?.getattr("kind")?.extract()?;
     if !matches!(kind.as_str(), "b" | "i" | "u" | "f") {
         let dtype = arr.getattr("dtype")?.str()?.to_string();
-        return Err(to_pyerr(
-            py,
-            MpcError::InvalidParameter {
-                arg: arg.to_string(),
-                msg: format!("must hold real numbers, got dtype {dtype}"),
-            },
-        ));
+        return Err(MpcError::param(arg, format!("must hold real numbers, got dtype {dtype}")).into());
     }
     let arr = arr.call_method1("astype", ("float64",))?;
     arr.extract::<PyReadonlyArrayDyn<'py, f64>>()
-        .map_err(|e| shape_err(py, arg, format!("cannot be read as float64: {e}")))
+        .map_err(|e| shape_err(arg, format!("cannot be read as float64: {e}")))
 }
 
 /// An input array as a row-major float64 buffer plus its shape. C-contiguous float64 input is
@@ -110,7 +115,6 @@ impl<'py> Input<'py> {
         let shape = view.shape().to_vec();
         if shape.len() != ndim {
             return Err(shape_err(
-                obj.py(),
                 arg,
                 format!("must be {ndim}-dimensional, got shape {shape:?}"),
             ));
@@ -119,12 +123,11 @@ impl<'py> Input<'py> {
     }
 
     /// Checks each axis against `expected` (None = any), naming `what` the axis must match.
-    pub fn expect(&self, py: Python<'_>, arg: &str, expected: &[(Option<usize>, &str)]) -> PyResult<()> {
+    pub fn expect(&self, arg: &str, expected: &[(Option<usize>, &str)]) -> PyResult<()> {
         for (axis, ((want, what), got)) in expected.iter().zip(&self.shape).enumerate() {
             if let Some(want) = want {
                 if want != got {
                     return Err(shape_err(
-                        py,
                         arg,
                         format!(
                             "axis {axis} has length {got}, expected {want} ({what}); shape {:?}",
@@ -178,29 +181,18 @@ fn shown(obj: &Bound<'_, PyAny>) -> String {
     obj.repr().map(|r| r.to_string()).unwrap_or_default()
 }
 
-fn bad_param(py: Python<'_>, arg: &str, msg: String) -> PyErr {
-    to_pyerr(
-        py,
-        MpcError::InvalidParameter {
-            arg: arg.to_string(),
-            msg,
-        },
-    )
+fn bad_param(arg: &str, msg: String) -> PyErr {
+    MpcError::param(arg, msg).into()
 }
 
 /// An integer argument: bools, floats and values outside the 64-bit range are
 /// `InvalidParameterError`s naming the argument.
 pub fn int_arg(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<i64> {
     if obj.is_instance_of::<pyo3::types::PyBool>() || obj.is_instance_of::<pyo3::types::PyFloat>() {
-        return Err(bad_param(
-            obj.py(),
-            arg,
-            format!("must be an integer, got {}", shown(obj)),
-        ));
+        return Err(bad_param(arg, format!("must be an integer, got {}", shown(obj))));
     }
     obj.extract::<i64>().map_err(|_| {
         bad_param(
-            obj.py(),
             arg,
             format!("must be an integer in the 64-bit range, got {}", shown(obj)),
         )
@@ -210,10 +202,10 @@ pub fn int_arg(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<i64> {
 /// A real scalar argument (bools rejected), as f64.
 pub fn float_arg(obj: &Bound<'_, PyAny>, arg: &str) -> PyResult<f64> {
     if obj.is_instance_of::<pyo3::types::PyBool>() {
-        return Err(bad_param(obj.py(), arg, "must be a real number, got bool".into()));
+        return Err(bad_param(arg, "must be a real number, got bool".into()));
     }
     obj.extract::<f64>()
-        .map_err(|_| bad_param(obj.py(), arg, format!("must be a real number, got {}", shown(obj))))
+        .map_err(|_| bad_param(arg, format!("must be a real number, got {}", shown(obj))))
 }
 
 /// `threads`: None (the global rayon pool) or an integer in 1..=1024.
@@ -223,10 +215,6 @@ pub fn threads_arg(obj: Option<&Bound<'_, PyAny>>) -> PyResult<Option<usize>> {
     };
     match int_arg(obj, "threads")? {
         t @ 1..=1024 => Ok(Some(t as usize)),
-        t => Err(bad_param(
-            obj.py(),
-            "threads",
-            format!("must be between 1 and 1024, got {t}"),
-        )),
+        t => Err(bad_param("threads", format!("must be between 1 and 1024, got {t}"))),
     }
 }

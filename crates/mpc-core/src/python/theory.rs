@@ -1,17 +1,20 @@
-//! Bindings of the theory mode (owned by the theory work): `TheoryCore`, a closed-form LQ MPC
-//! plus the tailored-loss gradient, the delayed online update and the exact loss discrepancy.
-//! It is built from (A, B, Q, R, horizon) — the same inputs as `LqMpc`, so the same DARE
-//! solution P — because `LqMpc`'s Rust value is private to its binding module.
+//! Bindings of the theory mode: `TheoryCore`, the theory-mode kernels (tailored-loss gradient,
+//! delayed online update, exact loss discrepancy) over an `LqMpc`. `TheoryCore.from_mpc(mpc)`
+//! shares that controller's Rust value (one DARE solve); `TheoryCore(A, B, Q, R, horizon)`
+//! builds its own controller and exposes it as `.mpc`.
 #![allow(non_snake_case)]
 
 use crate::theory::{LossKind, OnlineRun};
+use std::sync::Arc;
+
 use crate::{LqMpc, MpcError};
 use numpy::ndarray::{ArrayD, IxDyn};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyArrayDyn};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use super::convert::{detached, float_arg, int_arg, mat2, matrix, threads_arg, to_pyerr, vec1, Input};
+use super::convert::{detached, float_arg, int_arg, mat2, matrix, threads_arg, vec1, Input};
+use super::lq::PyLqMpc;
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<TheoryCore>()?;
@@ -24,17 +27,23 @@ fn arrd<'py>(py: Python<'py>, v: Vec<f64>, shape: &[usize]) -> Bound<'py, PyArra
         .into_pyarray(py)
 }
 
-fn loss_kind(py: Python<'_>, name: &Bound<'_, PyAny>) -> PyResult<LossKind> {
+fn loss_kind(name: &Bound<'_, PyAny>) -> PyResult<LossKind> {
     let name: String = name
         .extract()
-        .map_err(|_| to_pyerr(py, MpcError::param("loss", "must be a str: 'tailored', 'mse' or 'mae'")))?;
-    LossKind::parse(&name).map_err(|e| to_pyerr(py, e))
+        .map_err(|_| PyErr::from(MpcError::param("loss", "must be a str: 'tailored', 'mse' or 'mae'")))?;
+    LossKind::parse(&name).map_err(PyErr::from)
 }
 
-/// Closed-form LQ MPC with the theory-mode kernels (Theorem 1 / Corollary 1).
+/// The theory-mode kernels (Theorem 1 / Corollary 1) over a closed-form LQ MPC.
+///
+/// ``TheoryCore.from_mpc(mpc)`` shares an existing :class:`LqMpc` (no second DARE solve);
+/// ``TheoryCore(A, B, Q, R, horizon)`` builds its own (same arguments and errors as ``LqMpc``).
+/// The affine L2D is ``ŵ_{t+j|t} = Σ_i φ_{t,i} θ[i, j, :]`` with θ of shape (p, k, n).
 #[pyclass(name = "TheoryCore", module = "instructmpc._core", frozen)]
 pub struct TheoryCore {
-    inner: LqMpc,
+    /// The Python controller object (returned by `.mpc`) and its shared Rust value.
+    mpc: Py<PyLqMpc>,
+    inner: Arc<LqMpc>,
 }
 
 #[pymethods]
@@ -50,32 +59,77 @@ impl TheoryCore {
     ) -> PyResult<Self> {
         let horizon = int_arg(horizon, "horizon")?;
         let (a, b, q, r) = (matrix(A, "A")?, matrix(B, "B")?, matrix(Q, "Q")?, matrix(R, "R")?);
-        let inner = detached(py, move || LqMpc::new(a, b, q, r, horizon))?;
-        Ok(TheoryCore { inner })
+        let inner = Arc::new(detached(py, move || LqMpc::new(a, b, q, r, horizon))?);
+        let mpc = Py::new(py, PyLqMpc { inner: inner.clone() })?;
+        Ok(TheoryCore { mpc, inner })
     }
 
+    /// A ``TheoryCore`` over an existing controller, sharing its DARE solution and gains.
+    ///
+    /// Args:
+    ///     mpc: an :class:`LqMpc`; ``core.mpc is mpc`` afterwards.
+    ///
+    /// Raises:
+    ///     TypeError: mpc is not an ``LqMpc``.
+    #[staticmethod]
+    fn from_mpc(mpc: Bound<'_, PyLqMpc>) -> Self {
+        let inner = mpc.get().inner.clone();
+        TheoryCore {
+            mpc: mpc.unbind(),
+            inner,
+        }
+    }
+
+    /// The :class:`LqMpc` whose gains this core uses (the same object every time).
+    #[getter]
+    fn mpc(&self, py: Python<'_>) -> Py<PyLqMpc> {
+        self.mpc.clone_ref(py)
+    }
+    /// Prediction horizon k (steps).
     #[getter]
     fn horizon(&self) -> usize {
         self.inner.horizon()
     }
+    /// State dimension n.
     #[getter]
     fn state_dim(&self) -> usize {
         self.inner.n()
     }
 
-    /// `v_t = Σ_{τ≥t} (F')^{τ−t} P w_τ`, t = 0..T, shape (T+1, n), `v_T = 0`.
+    /// Discounted disturbance sums ``v_t = Σ_{τ≥t} (F')^{τ−t} P w_τ`` for t = 0..T.
+    ///
+    /// Args:
+    ///     w: (T, n) disturbances.
+    ///
+    /// Returns:
+    ///     (T+1, n) float64, ``v_T = 0``.
+    ///
+    /// Raises:
+    ///     ShapeError: w not (T, n). NonFiniteError: NaN or inf in w.
     fn disturbance_sums<'py>(&self, py: Python<'py>, w: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyArray2<f64>>> {
         let n = self.inner.n();
         let w = Input::new(w, "w", 2)?;
-        w.expect(py, "w", &[(None, "T"), (Some(n), "state dimension n")])?;
+        w.expect("w", &[(None, "T"), (Some(n), "state dimension n")])?;
         let steps = w.shape[0];
         let wd = w.data();
         let v = detached(py, || self.inner.disturbance_sums(&wd, steps))?;
         Ok(mat2(py, v, steps + 1, n))
     }
 
-    /// `(L(θ), ∇_θ L(θ))` of one window: `loss` in {"tailored", "mse", "mae"}, `w_window`
-    /// (h, n) with 1 ≤ h ≤ k, `phi` (p,), `theta` (p, k, n). The gradient has shape (p, k, n).
+    /// Loss and gradient ``(L(θ), ∇_θ L(θ))`` of one revealed window.
+    ///
+    /// Args:
+    ///     loss: "tailored" (ψ̂'Hψ̂, Corollary 1), "mse" or "mae".
+    ///     w_window: (h, n) revealed disturbances, 1 <= h <= k.
+    ///     phi: (p,) context features.
+    ///     theta: (p, k, n) parameters of the affine L2D.
+    ///
+    /// Returns:
+    ///     (loss value, gradient of shape (p, k, n)).
+    ///
+    /// Raises:
+    ///     ShapeError: shapes that do not match. NonFiniteError: NaN or inf in an input.
+    ///     InvalidParameterError: unknown loss name.
     fn loss_grad<'py>(
         &self,
         py: Python<'py>,
@@ -85,15 +139,14 @@ impl TheoryCore {
         theta: &Bound<'py, PyAny>,
     ) -> PyResult<(f64, Bound<'py, PyArrayDyn<f64>>)> {
         let (n, k) = (self.inner.n(), self.inner.horizon());
-        let kind = loss_kind(py, loss)?;
+        let kind = loss_kind(loss)?;
         let ww = Input::new(w_window, "w_window", 2)?;
-        ww.expect(py, "w_window", &[(None, "h <= k"), (Some(n), "state dimension n")])?;
+        ww.expect("w_window", &[(None, "h <= k"), (Some(n), "state dimension n")])?;
         let h = ww.shape[0];
         let ph = Input::new(phi, "phi", 1)?;
         let p = ph.shape[0];
         let th = Input::new(theta, "theta", 3)?;
         th.expect(
-            py,
             "theta",
             &[
                 (Some(p), "features p, the length of phi"),
@@ -106,10 +159,24 @@ impl TheoryCore {
         Ok((l, arrd(py, g, &[p, k, n])))
     }
 
-    /// Delayed projected online gradient descent on E episodes (Theorem 1's update):
-    /// `w` (E, T, n), `phi` (E, T, p), `theta0` (p, k, n) inside the ball of `radius`,
-    /// `grad_bound` = G. Returns a dict with `w_hat` (E, T, k, n), `losses` (E, T),
-    /// `grad_norms` (E, T), `theta_final` (E, p, k, n).
+    /// Delayed projected online gradient descent on E episodes (Theorem 1's update)
+    /// ``θ_{t+1} = Π(θ_t − η_t ∇L_{t−k+1}(θ_{t−k+1}))``, ``η_t = D/(G√(2(2k−1)(t+1)))``.
+    ///
+    /// Args:
+    ///     loss: "tailored", "mse" or "mae".
+    ///     w: (E, T, n) disturbances.
+    ///     phi: (E, T, p) context features.
+    ///     theta0: (p, k, n) start, inside the Frobenius ball of ``radius`` (D = 2 radius).
+    ///     radius: ball radius (> 0). grad_bound: G (> 0), the gradient-norm bound.
+    ///     threads: worker threads, 1..=1024, or None for the global pool.
+    ///
+    /// Returns:
+    ///     dict with 'w_hat' (E, T, k, n), 'losses' (E, T), 'grad_norms' (E, T),
+    ///     'theta_final' (E, p, k, n).
+    ///
+    /// Raises:
+    ///     ShapeError, NonFiniteError: bad arrays. InvalidParameterError: bad loss, radius,
+    ///     grad_bound, threads, or theta0 outside the ball.
     #[pyo3(signature = (loss, w, phi, theta0, radius, grad_bound, threads=None))]
     #[allow(clippy::too_many_arguments)]
     fn online_batch<'py>(
@@ -124,20 +191,18 @@ impl TheoryCore {
         threads: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<Bound<'py, PyDict>> {
         let (n, k) = (self.inner.n(), self.inner.horizon());
-        let kind = loss_kind(py, loss)?;
+        let kind = loss_kind(loss)?;
         let radius = float_arg(radius, "radius")?;
         let grad_bound = float_arg(grad_bound, "grad_bound")?;
         let threads = threads_arg(threads)?;
         let w = Input::new(w, "w", 3)?;
         w.expect(
-            py,
             "w",
             &[(None, "episodes E"), (None, "T"), (Some(n), "state dimension n")],
         )?;
         let (episodes, steps) = (w.shape[0], w.shape[1]);
         let ph = Input::new(phi, "phi", 3)?;
         ph.expect(
-            py,
             "phi",
             &[
                 (Some(episodes), "episodes E, axis 0 of w"),
@@ -148,7 +213,6 @@ impl TheoryCore {
         let p = ph.shape[2];
         let th = Input::new(theta0, "theta0", 3)?;
         th.expect(
-            py,
             "theta0",
             &[
                 (Some(p), "features p, axis 2 of phi"),
@@ -179,8 +243,18 @@ impl TheoryCore {
         Ok(out)
     }
 
-    /// Exact per-step loss discrepancy of the tailored loss, `LD_t = ‖∇L_t − ∇ψ_t'Hψ_t‖`
-    /// (θ-independent): `w` (T, n), `phi_norms` (T,) = ‖φ_t‖. Returns (T,).
+    /// Exact per-step loss discrepancy of the tailored loss, ``LD_t = ‖∇L_t − ∇ψ_t'Hψ_t‖``
+    /// (θ-independent).
+    ///
+    /// Args:
+    ///     w: (T, n) disturbances.
+    ///     phi_norms: (T,) feature norms ‖φ_t‖.
+    ///
+    /// Returns:
+    ///     (T,) float64.
+    ///
+    /// Raises:
+    ///     ShapeError: shapes that do not match. NonFiniteError: NaN or inf in an input.
     fn tailored_loss_discrepancy<'py>(
         &self,
         py: Python<'py>,
@@ -189,10 +263,10 @@ impl TheoryCore {
     ) -> PyResult<Bound<'py, PyArray1<f64>>> {
         let n = self.inner.n();
         let w = Input::new(w, "w", 2)?;
-        w.expect(py, "w", &[(None, "T"), (Some(n), "state dimension n")])?;
+        w.expect("w", &[(None, "T"), (Some(n), "state dimension n")])?;
         let steps = w.shape[0];
         let pn = Input::new(phi_norms, "phi_norms", 1)?;
-        pn.expect(py, "phi_norms", &[(Some(steps), "T, the length of w")])?;
+        pn.expect("phi_norms", &[(Some(steps), "T, the length of w")])?;
         let (wd, pd) = (w.data(), pn.data());
         let ld = detached(py, || self.inner.tailored_loss_discrepancy(&wd, &pd, steps))?;
         Ok(vec1(py, ld))
