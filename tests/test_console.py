@@ -21,22 +21,24 @@ import pytest
 pytest.importorskip("starlette")
 pytest.importorskip("httpx")
 
-from starlette.testclient import TestClient  # noqa: E402
+from starlette.testclient import TestClient
 
-from instructmpc import LqMpc  # noqa: E402
-from instructmpc.console import MAX_INSTRUCTION_CHARS, ConsoleConfig, create_app  # noqa: E402
-from instructmpc.console.app import MAX_BODY_BYTES, STATIC_DIR  # noqa: E402
-from instructmpc.console.driver import INITIAL_CONTEXT  # noqa: E402
-from instructmpc.envs import robot as R  # noqa: E402
-from instructmpc.finetune.dpo import DpoSettings  # noqa: E402
-from instructmpc.l2d.errors import InvalidArgumentError  # noqa: E402
+from instructmpc import LqMpc
+from instructmpc.console import MAX_INSTRUCTION_CHARS, ConsoleConfig, create_app
+from instructmpc.console.app import MAX_BODY_BYTES, STATIC_DIR
+from instructmpc.console.driver import INITIAL_CONTEXT
+from instructmpc.envs import robot as R
+from instructmpc.finetune.dpo import DpoSettings
+from instructmpc.l2d.errors import InvalidArgumentError
 
 BASE = "http://127.0.0.1"
 T = 40
 SEED = 3
 
 
-def wait_for(get: Callable[[], dict[str, Any]], pred: Callable[[dict[str, Any]], bool], timeout: float = 60.0) -> dict[str, Any]:
+def wait_for(
+    get: Callable[[], dict[str, Any]], pred: Callable[[dict[str, Any]], bool], timeout: float = 60.0
+) -> dict[str, Any]:
     """Polls ``get()`` until ``pred`` holds; fails after ``timeout`` seconds."""
     deadline = time.monotonic() + timeout
     while True:
@@ -107,10 +109,18 @@ def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Console]:
 
 
 def test_config_rejects_bad_values_naming_the_argument() -> None:
-    for kw, arg in (({"port": 70000}, "port"), ({"app": "energy"}, "app"), ({"steps_per_second": 0.0}, "steps_per_second"),
-                    ({"T": 5, "horizon": 10}, "horizon"), ({"T": 30}, "T"), ({"training": "later"}, "training"), ({"threshold": 0}, "threshold")):  # fmt: skip
+    cases: list[tuple[dict[str, Any], str]] = [
+        ({"port": 70000}, "port"),
+        ({"app": "energy"}, "app"),
+        ({"steps_per_second": 0.0}, "steps_per_second"),
+        ({"T": 5, "horizon": 10}, "horizon"),
+        ({"T": 30}, "T"),
+        ({"training": "later"}, "training"),
+        ({"threshold": 0}, "threshold"),
+    ]
+    for kw, arg in cases:
         with pytest.raises(InvalidArgumentError) as err:
-            ConsoleConfig(**kw)  # type: ignore[arg-type]
+            ConsoleConfig(**kw)
         assert err.value.argument == arg
     assert ConsoleConfig().host == "127.0.0.1"  # loopback unless told otherwise
     assert ConsoleConfig().run_dir == "results/console-run"  # never the committed results/robot store
@@ -118,8 +128,9 @@ def test_config_rejects_bad_values_naming_the_argument() -> None:
 
 def test_state_has_the_documented_fields_and_advances(console: Console) -> None:
     s = console.state()
-    for key in ("t", "scenarios", "probabilities", "context", "cost", "classic_cost", "pairs", "rounds", "training",
-                "position", "classic_position", "trail", "classic_trail", "path", "history", "forecast_push", "rate"):  # fmt: skip
+    documented = "t scenarios probabilities context cost classic_cost pairs rounds training position"
+    documented += " classic_position trail classic_trail path history forecast_push rate"
+    for key in documented.split():
         assert key in s, key
     assert tuple(s["scenarios"]) == R.SCENARIO_NAMES
     assert len(s["probabilities"]) == len(R.SCENARIO_NAMES)
@@ -190,7 +201,9 @@ def test_a_newer_instruction_supersedes_a_pending_one(console: Console) -> None:
     console.pause()
     try:
         a = console.post("/api/instruction", {"text": "Expect still air."}).json()["entry"]
-        b = console.post("/api/instruction", {"text": "Heads up, strong wind from the north hitting the robot right now."}).json()["entry"]
+        b = console.post(
+            "/api/instruction", {"text": "Heads up, strong wind from the north hitting the robot right now."}
+        ).json()["entry"]
     finally:
         console.resume()
     s = wait_for(console.state, lambda x: x["context"] == b["text"], timeout=20)
@@ -206,8 +219,13 @@ def test_instruction_limits_and_bad_payloads(console: Console) -> None:
     assert r.json()["limit"] == limit and r.json()["length"] == limit + 1 and "500" in r.json()["error"]
     assert console.post("/api/instruction", {"text": "n" * limit}).status_code == 202
     c = console.client
-    assert c.post("/api/instruction", content=b'{"text": "hi"}', headers={"content-type": "text/plain"}).status_code == 415
-    assert c.post("/api/instruction", content=b"{not json", headers={"content-type": "application/json"}).status_code == 400
+    assert (
+        c.post("/api/instruction", content=b'{"text": "hi"}', headers={"content-type": "text/plain"}).status_code == 415
+    )
+    assert (
+        c.post("/api/instruction", content=b"{not json", headers={"content-type": "application/json"}).status_code
+        == 400
+    )
     for body, arg in (({}, "text"), ({"text": 5}, "text"), ({"text": "   \n\t "}, "text")):
         r = console.post("/api/instruction", body)
         assert r.status_code == 422 and r.json()["argument"] == arg, body
@@ -306,7 +324,11 @@ def test_learning_state_and_control_during_a_background_round(console: Console) 
         seen_training = wait_for(console.state, lambda x: x["training"] or x["rounds"] >= 1, timeout=120)
         if seen_training["training"]:
             # control keeps stepping while the round trains (the previous adapter answers)
-            wait_for(console.state, lambda x: x["steps_total"] > seen_training["steps_total"] + 3 or not x["training"], timeout=30)
+            wait_for(
+                console.state,
+                lambda x: x["steps_total"] > seen_training["steps_total"] + 3 or not x["training"],
+                timeout=30,
+            )
         done = wait_for(console.state, lambda x: x["rounds"] >= 1 and not x["training"], timeout=180)
         assert done["pairs"] >= 6
         time.sleep(1.0)
@@ -322,20 +344,26 @@ def test_learning_state_and_control_during_a_background_round(console: Console) 
 
 
 def test_stop_leaves_a_consistent_run_dir_and_reopening_resumes(tmp_path: Path) -> None:
-    cfg = ConsoleConfig(run_dir=str(tmp_path), steps_per_second=50.0, seed=11, T=T, threshold=10_000, history_episodes=100)
+    cfg = ConsoleConfig(
+        run_dir=str(tmp_path), steps_per_second=50.0, seed=11, T=T, threshold=10_000, history_episodes=100
+    )
     text = "Expect a strong westerly gust this step."
+    waiting = "Weather radar: the air is calm."
     app = create_app(cfg)
     with TestClient(app, base_url=BASE) as c:
         get = lambda: c.get("/api/state").json()  # noqa: E731
         wait_for(get, lambda s: s["status"] == "running" and len(s["episodes"]) >= 1, timeout=180)
         assert c.post("/api/instruction", json={"text": text}).status_code == 202
         wait_for(get, lambda s: s["context"] == text and s["t"] >= 5, timeout=20)
+        c.post("/api/pause", json={"paused": True})
+        time.sleep(0.3)
+        assert c.post("/api/instruction", json={"text": waiting}).status_code == 202  # pending at stop
     driver = app.state.driver
     assert not driver.running and driver.state()["status"] == "stopped"
     before = driver.state()
     saved = json.loads((tmp_path / "console.json").read_text())
     assert saved["seed"] == 11 and saved["next_episode"] == before["episode"] + 1
-    assert [h["text"] for h in saved["history"]] == [text]
+    assert [(h["text"], h["status"]) for h in saved["history"]] == [(text, "applied"), (waiting, "pending")]
     pairs_before = driver.loop.pairs
     # the instruction's step was revealed (in the episode, or by end_episode() on stop)
     assert text in {p.context for p in driver.loop.stored_pairs()[""]}
@@ -345,5 +373,9 @@ def test_stop_leaves_a_consistent_run_dir_and_reopening_resumes(tmp_path: Path) 
         c2.post("/api/pause", json={"paused": True})
         s = wait_for(lambda: c2.get("/api/state").json(), lambda x: x["status"] in ("running", "paused"), timeout=180)
         assert s["episode"] == saved["next_episode"]
-        assert [h["text"] for h in s["history"]] == [text] and s["context"] == text
+        assert [h["text"] for h in s["history"]] == [text, waiting] and s["context"] == text
         assert s["pairs"] == pairs_before
+        assert s["pending"]["text"] == waiting  # the instruction that was waiting applies first
+        c2.post("/api/pause", json={"paused": False})
+        s = wait_for(lambda: c2.get("/api/state").json(), lambda x: x["context"] == waiting, timeout=20)
+        assert s["history"][-1]["status"] == "applied" and s["history"][-1]["applied_step"] == 0

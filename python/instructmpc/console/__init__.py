@@ -16,7 +16,15 @@ from .server import register, serve
 if TYPE_CHECKING:
     from starlette.applications import Starlette
 
-__all__ = ["ConsoleConfig", "ConsoleDriver", "InstructionTooLongError", "MAX_INSTRUCTION_CHARS", "create_app", "register", "serve"]
+__all__ = [
+    "MAX_INSTRUCTION_CHARS",
+    "ConsoleConfig",
+    "ConsoleDriver",
+    "InstructionTooLongError",
+    "create_app",
+    "register",
+    "serve",
+]
 
 
 def create_app(config: ConsoleConfig, driver: ConsoleDriver | None = None) -> Starlette:

@@ -4,7 +4,8 @@ Routes:
     ``GET /``                  the page (``static/index.html``; its JS and CSS under ``/static``)
     ``GET /api/state``         the full state (see :meth:`ConsoleDriver.state`)
     ``GET /api/events``        server-sent events: ``state`` (full, on connect), ``step``,
-                               ``episode``, ``instruction``, ``applied``, ``status``, ``resync``
+                               ``episode``, ``instruction``, ``applied``, ``controls``, ``status``,
+                               ``resync``
     ``POST /api/instruction``  ``{"text": str}`` -> 202 and the history entry; 413 when the text
                                is over the limit (500 characters by default), 422 when blank
     ``POST /api/rate``         ``{"steps_per_second": float}``
@@ -44,7 +45,7 @@ from .broadcast import Broadcaster, TooManySubscribersError, encode
 from .config import ConsoleConfig
 from .driver import ConsoleDriver, InstructionTooLongError
 
-__all__ = ["create_app", "STATIC_DIR", "MAX_BODY_BYTES"]
+__all__ = ["MAX_BODY_BYTES", "STATIC_DIR", "create_app"]
 
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 #: Largest accepted POST body (bytes).
@@ -169,7 +170,10 @@ def create_app(config: ConsoleConfig, driver: ConsoleDriver | None = None) -> St
             except _ApiError as err:
                 return JSONResponse(err.body, status_code=err.status)
             except InstructionTooLongError as err:
-                return JSONResponse({"error": str(err), "argument": err.argument, "length": err.length, "limit": err.limit}, status_code=413)
+                return JSONResponse(
+                    {"error": str(err), "argument": err.argument, "length": err.length, "limit": err.limit},
+                    status_code=413,
+                )
             except InvalidArgumentError as err:
                 return JSONResponse({"error": str(err), "argument": err.argument}, status_code=422)
 
@@ -188,7 +192,9 @@ def create_app(config: ConsoleConfig, driver: ConsoleDriver | None = None) -> St
     async def instruction(request: Request) -> Response:
         data = await _json_body(request)
         entry = driver.submit_instruction(_field(data, "text"))
-        return JSONResponse({"accepted": True, "entry": entry, "applies_from_step": entry["received_step"] + 1}, status_code=202)
+        return JSONResponse(
+            {"accepted": True, "entry": entry, "applies_from_step": entry["received_step"] + 1}, status_code=202
+        )
 
     async def rate(request: Request) -> Response:
         data = await _json_body(request)

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import ipaddress
 from dataclasses import dataclass, field
+from typing import Literal
 
 from ..finetune.dpo import DpoSettings
 from ..l2d.errors import InvalidArgumentError
 
-__all__ = ["APPS", "ConsoleConfig", "MAX_INSTRUCTION_CHARS", "is_loopback"]
+__all__ = ["APPS", "MAX_INSTRUCTION_CHARS", "ConsoleConfig", "is_loopback"]
 
 #: Longest instruction accepted by ``POST /api/instruction`` (characters, before sanitizing).
 #: Longer ones get HTTP 413; the page's text box enforces the same limit.
@@ -72,7 +73,7 @@ class ConsoleConfig:
     threshold: int = 240
     horizon: int = 10
     T: int = 240
-    training: str = "background"
+    training: Literal["background", "inline"] = "background"
     dpo: DpoSettings = field(default_factory=DpoSettings)
     max_rounds: int | None = None
     max_instruction_chars: int = MAX_INSTRUCTION_CHARS
@@ -94,7 +95,16 @@ class ConsoleConfig:
             raise InvalidArgumentError("app", f"must be one of {APPS}, got {self.app!r}")
         if self.training not in ("background", "inline"):
             raise InvalidArgumentError("training", f"must be 'background' or 'inline', got {self.training!r}")
-        for name in ("threshold", "horizon", "T", "max_instruction_chars", "instruction_burst", "max_subscribers", "history_size", "history_episodes"):
+        for name in (
+            "threshold",
+            "horizon",
+            "T",
+            "max_instruction_chars",
+            "instruction_burst",
+            "max_subscribers",
+            "history_size",
+            "history_episodes",
+        ):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise InvalidArgumentError(name, f"must be a positive int, got {v!r}")
@@ -102,19 +112,28 @@ class ConsoleConfig:
             raise InvalidArgumentError("horizon", f"must be <= T = {self.T}, got {self.horizon}")
         # the scenario library is estimated from windows w_{t..t+k-1} of history episodes, so
         # its gust scenarios exist only if gust steps (the first two: 20 and 25) start windows
-        if self.T < 26 + self.horizon:
-            raise InvalidArgumentError("T", f"must be >= {26 + self.horizon} (gust steps 20 and 25 plus the horizon), got {self.T}")
+        if 26 + self.horizon > self.T:
+            raise InvalidArgumentError(
+                "T", f"must be >= {26 + self.horizon} (gust steps 20 and 25 plus the horizon), got {self.T}"
+            )
         if self.history_episodes < 50:
-            raise InvalidArgumentError("history_episodes", f"must be >= 50 (every gust direction needs examples), got {self.history_episodes}")
+            raise InvalidArgumentError(
+                "history_episodes", f"must be >= 50 (every gust direction needs examples), got {self.history_episodes}"
+            )
         if not (0 < self.min_rate <= self.max_rate):
-            raise InvalidArgumentError("min_rate", f"need 0 < min_rate <= max_rate, got {self.min_rate}, {self.max_rate}")
+            raise InvalidArgumentError(
+                "min_rate", f"need 0 < min_rate <= max_rate, got {self.min_rate}, {self.max_rate}"
+            )
         if not (self.min_rate <= self.steps_per_second <= self.max_rate):
             raise InvalidArgumentError(
-                "steps_per_second", f"must be in [{self.min_rate}, {self.max_rate}] steps/s, got {self.steps_per_second!r}"
+                "steps_per_second",
+                f"must be in [{self.min_rate}, {self.max_rate}] steps/s, got {self.steps_per_second!r}",
             )
         if not (self.instruction_rate > 0):
             raise InvalidArgumentError("instruction_rate", f"must be > 0 requests/s, got {self.instruction_rate!r}")
-        if self.max_rounds is not None and (not isinstance(self.max_rounds, int) or isinstance(self.max_rounds, bool) or self.max_rounds < 0):
+        if self.max_rounds is not None and (
+            not isinstance(self.max_rounds, int) or isinstance(self.max_rounds, bool) or self.max_rounds < 0
+        ):
             raise InvalidArgumentError("max_rounds", f"must be None or an int >= 0, got {self.max_rounds!r}")
         if not isinstance(self.dpo, DpoSettings):
             raise InvalidArgumentError("dpo", f"expected a DpoSettings, got {type(self.dpo).__name__}")

@@ -40,7 +40,7 @@ from ..l2d.core import sanitize_context
 from ..l2d.errors import InvalidArgumentError
 from .config import ConsoleConfig
 
-__all__ = ["ConsoleDriver", "InstructionTooLongError", "ClosedLoop", "INITIAL_CONTEXT"]
+__all__ = ["INITIAL_CONTEXT", "ClosedLoop", "ConsoleDriver", "InstructionTooLongError"]
 
 #: Context in force before the operator sends anything.
 INITIAL_CONTEXT = "No wind reports."
@@ -65,13 +65,16 @@ class ClosedLoop(Protocol):
     """What the driver needs of ``im.InstructMPC``."""
 
     last_forecast: Any
-    pairs: int
-    rounds_done: int
-    training_in_progress: bool
 
+    @property
+    def pairs(self) -> int: ...
+    @property
+    def rounds_done(self) -> int: ...
+    @property
+    def training_in_progress(self) -> bool: ...
     def act(self, x: NDArray[np.float64], context: str) -> NDArray[np.float64]: ...
-    def observe(self, w: NDArray[np.float64]) -> None: ...
-    def end_episode(self) -> None: ...
+    def observe(self, w: NDArray[np.float64]) -> object: ...
+    def end_episode(self) -> object: ...
     def close(self) -> None: ...
 
 
@@ -134,6 +137,7 @@ class ConsoleDriver:
         self._episodes: deque[dict[str, Any]] = deque(maxlen=20)
         self._next_id = 1
         self._seed = config.seed
+        self._next_episode = 0
         self._episode: _Episode | None = None
         self._t = 0
         self._steps_total = 0
@@ -158,42 +162,49 @@ class ConsoleDriver:
         self._thread = threading.Thread(target=self._main, name="instructmpc-console-driver", daemon=True)
         self._thread.start()
 
-    def stop(self, timeout: float | None = 120.0) -> None:
+    def stop(self, timeout: float | None = None) -> None:
         """Stops stepping, then closes the loop so its run directory is left consistent.
 
         Args:
-            timeout: seconds to wait for the thread's step in flight (a DPO round running
-                inline can take longer; ``loop.close()`` waits for a background one).
+            timeout: seconds to wait for the step in flight (or the model still loading, or an
+                inline DPO round); ``None`` waits as long as it takes. If the thread is still
+                busy then, it closes the loop itself when it gets there.
         """
         self._stop.set()
         self._wake.set()
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout)
+            if self._thread.is_alive():
+                return
         self._shutdown()
 
     def _shutdown(self) -> None:
+        """Ends the partial episode, saves ``console.json``, closes the loop (once)."""
         with self._close_lock:
             if self._closed:
                 return
             self._closed = True
         loop = self.loop
         try:
-            if loop is not None:
-                if self._t > 0:
-                    loop.end_episode()  # the partial episode's tail windows become pairs
-                self._save()
+            # after a failure inside a step the loop may be mid-step: leave its episode open
+            if loop is not None and self._t > 0 and self._status != "error":
+                loop.end_episode()  # the partial episode's open windows become pairs
         finally:
-            if loop is not None:
-                loop.close()
-                # close() loads a finished background round and may start the next one that is
-                # already due; wait for those too, so no training thread outlives the console
-                # (rounds are bounded: the store no longer grows)
-                while loop.training_in_progress:
+            try:
+                if loop is not None:
+                    self._save()
+            finally:
+                if loop is not None:
                     loop.close()
-            with self._lock:
-                if self._status != "error":
-                    self._status = "stopped"
-            self.publish({"type": "status", "status": "stopped"})
+                    # close() loads a finished background round and may start the next one that
+                    # is already due; wait for those too, so no training thread outlives the
+                    # console (they are bounded: the store no longer grows)
+                    while loop.training_in_progress:
+                        loop.close()
+                with self._lock:
+                    if self._status != "error":
+                        self._status = "stopped"
+                self.publish({"type": "status", "status": "stopped"})
 
     @property
     def running(self) -> bool:
@@ -210,6 +221,9 @@ class ConsoleDriver:
                 self._error = f"{type(exc).__name__}: {exc}"
             traceback.print_exc()
             self.publish({"type": "status", "status": "error", "error": self._error})
+        finally:
+            if self._stop.is_set():  # stop() gave up waiting for this thread: close here
+                self._shutdown()
 
     def _setup(self) -> None:
         import instructmpc as im
@@ -259,6 +273,12 @@ class ConsoleDriver:
         self._episodes.extend(saved.get("episodes", []))
         self._history.extend(saved.get("history", []))
         self._next_id = 1 + max((int(h["id"]) for h in self._history), default=0)
+        # an instruction still waiting for its step when the console stopped applies first now
+        waiting = [h for h in self._history if h.get("status") == "pending"]
+        for h in waiting[:-1]:
+            h["status"] = "superseded"
+        if waiting:
+            self._pending = waiting[-1]
         if self._history:
             last = [h for h in self._history if h.get("applied_step") is not None]
             if last:
@@ -320,11 +340,18 @@ class ConsoleDriver:
     def set_rate(self, steps_per_second: Any) -> float:
         """Sets the control rate (steps/s, within ``[config.min_rate, config.max_rate]``)."""
         lo, hi = self.config.min_rate, self.config.max_rate
-        if isinstance(steps_per_second, bool) or not isinstance(steps_per_second, (int, float)) or not (lo <= steps_per_second <= hi):
-            raise InvalidArgumentError("steps_per_second", f"must be a number in [{lo}, {hi}] steps/s, got {steps_per_second!r}")
+        if (
+            isinstance(steps_per_second, bool)
+            or not isinstance(steps_per_second, (int, float))
+            or not (lo <= steps_per_second <= hi)
+        ):
+            raise InvalidArgumentError(
+                "steps_per_second", f"must be a number in [{lo}, {hi}] steps/s, got {steps_per_second!r}"
+            )
         with self._lock:
             self._rate = float(steps_per_second)
         self._wake.set()
+        self._publish_controls()
         return self._rate
 
     def set_paused(self, paused: Any) -> bool:
@@ -336,6 +363,7 @@ class ConsoleDriver:
             if self._status in ("running", "paused"):
                 self._status = "paused" if paused else "running"
         self._wake.set()
+        self._publish_controls()
         return paused
 
     def set_radar(self, enabled: Any) -> bool:
@@ -345,7 +373,20 @@ class ConsoleDriver:
             raise InvalidArgumentError("enabled", f"must be true or false, got {enabled!r}")
         with self._lock:
             self._radar = enabled
+        self._publish_controls()
         return enabled
+
+    def _publish_controls(self) -> None:
+        """Tells every page about a control change at once (also while paused)."""
+        with self._lock:
+            event = {
+                "type": "controls",
+                "status": self._status,
+                "paused": self._paused,
+                "rate": self._rate,
+                "radar_enabled": self._radar,
+            }
+        self.publish(event)
 
     # -- snapshots ------------------------------------------------------------------------
     def _learning_state(self) -> dict[str, Any]:

@@ -40,9 +40,13 @@ def serve(config: ConsoleConfig, *, log_level: str = "info") -> int:
             flush=True,
         )
     url_host = f"[{config.host}]" if ":" in config.host else config.host
-    print(f"instructmpc console: http://{url_host}:{config.port}/  (run dir {config.run_dir}; Ctrl-C stops)", flush=True)
+    print(
+        f"instructmpc console: http://{url_host}:{config.port}/  (run dir {config.run_dir}; Ctrl-C stops)", flush=True
+    )
     server = _Server(
-        uvicorn.Config(app, host=config.host, port=config.port, log_level=log_level, lifespan="on", timeout_graceful_shutdown=5)
+        uvicorn.Config(
+            app, host=config.host, port=config.port, log_level=log_level, lifespan="on", timeout_graceful_shutdown=5
+        )
     )
     try:
         server.run()
@@ -51,7 +55,11 @@ def serve(config: ConsoleConfig, *, log_level: str = "info") -> int:
     finally:
         driver.stop()
     state = driver.state()
-    print(f"console stopped at episode {state['episode']} step {state['t']}; pairs {state['pairs']}, DPO rounds {state['rounds']}", flush=True)
+    print(
+        f"console stopped at episode {state['episode']} step {state['t']}; "
+        f"pairs {state['pairs']}, DPO rounds {state['rounds']}",
+        flush=True,
+    )
     return 1 if state["status"] == "error" else 0
 
 
@@ -84,13 +92,30 @@ def register(subparsers: Any) -> None:
     p.add_argument("--host", default=d.host, help=f"address to bind (default {d.host}: this machine only)")
     p.add_argument("--port", type=int, default=d.port, help=f"TCP port (default {d.port})")
     p.add_argument("--app", choices=APPS, default=d.app, help="plant to drive")
-    p.add_argument("--model", default=None, help="local Hugging Face checkpoint or .gguf (default: bundled SmolLM2-135M)")
-    p.add_argument("--run-dir", default=d.run_dir, help=f"the loop's run directory; reopening resumes (default {d.run_dir})")
-    p.add_argument("--rate", type=float, default=d.steps_per_second, help=f"initial control rate, steps/s (default {d.steps_per_second})")
-    p.add_argument("--seed", type=int, default=None, help="wind seed of the first episode (default: random, or the saved one)")
-    p.add_argument("--threshold", type=int, default=d.threshold, help=f"new pairs per DPO round (default {d.threshold})")
+    p.add_argument(
+        "--model", default=None, help="local Hugging Face checkpoint or .gguf (default: bundled SmolLM2-135M)"
+    )
+    p.add_argument(
+        "--run-dir", default=d.run_dir, help=f"the loop's run directory; reopening resumes (default {d.run_dir})"
+    )
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=d.steps_per_second,
+        help=f"initial control rate, steps/s (default {d.steps_per_second})",
+    )
+    p.add_argument(
+        "--seed", type=int, default=None, help="wind seed of the first episode (default: random, or the saved one)"
+    )
+    p.add_argument(
+        "--threshold", type=int, default=d.threshold, help=f"new pairs per DPO round (default {d.threshold})"
+    )
     p.add_argument("--training", choices=("background", "inline"), default=d.training, help="where DPO rounds run")
-    p.add_argument("--max-rounds", type=int, default=None, help="stop fine-tuning after this many DPO rounds (default: no limit)")
-    p.add_argument("--dpo-steps", type=int, default=None, help="optimizer steps per DPO round (default: DpoSettings' own)")
+    p.add_argument(
+        "--max-rounds", type=int, default=None, help="stop fine-tuning after this many DPO rounds (default: no limit)"
+    )
+    p.add_argument(
+        "--dpo-steps", type=int, default=None, help="optimizer steps per DPO round (default: DpoSettings' own)"
+    )
     p.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
     p.set_defaults(func=_run)

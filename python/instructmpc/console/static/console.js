@@ -8,7 +8,7 @@
   let S = null;            // the full state, kept current by the event stream
   let barRows = [];        // one {name, fill, val} per scenario
   let fetching = null;
-  const VIEW = 2.75;       // half-width of the plotted square (m)
+  const MIN_VIEW = 2.6;    // half-width of the plotted square (m); grows to keep both robots in view
   const PUSH_SCALE = 0.11; // arrow length (m) per unit of velocity push
 
   // ---------------------------------------------------------------- state -------------------
@@ -195,6 +195,10 @@
   function draw() {
     fitCanvas();
     const W = canvas.width;
+    let VIEW = MIN_VIEW;
+    if (S && S.trail) {
+      for (const p of S.trail.concat(S.classic_trail)) VIEW = Math.max(VIEW, Math.abs(p[0]) + 0.3, Math.abs(p[1]) + 0.3);
+    }
     const s = W / (2 * VIEW);
     const X = (p) => W / 2 + p[0] * s;
     const Y = (p) => W / 2 - p[1] * s;
@@ -202,7 +206,7 @@
     // grid and compass
     g.lineWidth = 1;
     g.strokeStyle = "#18202a";
-    for (let v = -2; v <= 2; v += 1) {
+    for (let v = -Math.floor(VIEW); v <= Math.floor(VIEW); v += 1) {
       g.beginPath(); g.moveTo(X([v, -VIEW]), Y([v, -VIEW])); g.lineTo(X([v, VIEW]), Y([v, VIEW])); g.stroke();
       g.beginPath(); g.moveTo(X([-VIEW, v]), Y([-VIEW, v])); g.lineTo(X([VIEW, v]), Y([VIEW, v])); g.stroke();
     }
@@ -215,22 +219,22 @@
     // target path
     g.setLineDash([6, 5]); g.strokeStyle = "#5b6673"; g.lineWidth = 1.5;
     polyline(S.path, X, Y); g.setLineDash([]);
-    // trails
-    g.lineWidth = 2; g.strokeStyle = "rgba(240,166,64,0.55)"; polyline(S.classic_trail, X, Y);
-    g.lineWidth = 2.2; g.strokeStyle = "rgba(57,197,230,0.9)"; polyline(S.trail, X, Y);
+    // trails (the shadow's dashed on top, so it stays visible where the two coincide)
+    g.lineWidth = 2.4; g.strokeStyle = "rgba(57,197,230,0.9)"; polyline(S.trail, X, Y);
+    g.setLineDash([5, 4]); g.lineWidth = 1.6; g.strokeStyle = "rgba(240,166,64,0.85)"; polyline(S.classic_trail, X, Y);
+    g.setLineDash([]);
     // target marker
     const tg = S.target;
     g.strokeStyle = "#c9d1d9"; g.lineWidth = 1.5;
     g.beginPath(); g.moveTo(X(tg) - 7, Y(tg)); g.lineTo(X(tg) + 7, Y(tg)); g.moveTo(X(tg), Y(tg) - 7); g.lineTo(X(tg), Y(tg) + 7); g.stroke();
-    // shadow robot
-    const cp = S.classic_position;
-    g.strokeStyle = "#f0a640"; g.lineWidth = 2.5;
-    g.beginPath(); g.arc(X(cp), Y(cp), W / 90, 0, 2 * Math.PI); g.stroke();
-    // robot
+    // robot, then the shadow as a larger ring around its own position
     const rp = S.position;
     g.fillStyle = "#39c5e6";
-    g.beginPath(); g.arc(X(rp), Y(rp), W / 80, 0, 2 * Math.PI); g.fill();
+    g.beginPath(); g.arc(X(rp), Y(rp), W / 85, 0, 2 * Math.PI); g.fill();
     g.strokeStyle = "#0a0e13"; g.lineWidth = 2; g.stroke();
+    const cp = S.classic_position;
+    g.strokeStyle = "#f0a640"; g.lineWidth = 2.5;
+    g.beginPath(); g.arc(X(cp), Y(cp), W / 55, 0, 2 * Math.PI); g.stroke();
     // arrows: where the last step's wind actually pushed, and where the forecast said it would
     arrow(rp, S.wind_push, "rgba(201,209,217,0.75)", [4, 3], X, Y, s);
     arrow(rp, S.forecast_push, "#e062d8", [], X, Y, s);
@@ -344,6 +348,12 @@
     es.addEventListener("step", (m) => onStep(JSON.parse(m.data)));
     es.addEventListener("instruction", (m) => onInstruction(JSON.parse(m.data)));
     es.addEventListener("applied", (m) => onApplied(JSON.parse(m.data)));
+    es.addEventListener("controls", (m) => {
+      if (!S) return;
+      const ev = JSON.parse(m.data);
+      for (const k of ["status", "paused", "rate", "radar_enabled"]) S[k] = ev[k];
+      renderStep();
+    });
     for (const t of ["episode", "status", "resync"]) es.addEventListener(t, () => fetchState());
   }
 
