@@ -19,7 +19,7 @@ from collections.abc import Callable
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 H = 24
 TARIFF = np.array([0.247] * 8 + [0.65] * 2 + [1.105] * 2 + [0.65] * 2 + [1.105] * 5 + [0.65] * 5)
@@ -37,8 +37,12 @@ def _instances(n: int, seed: int = 0) -> list[tuple[float, np.ndarray, np.ndarra
     return out
 
 
-def _best_of(fn: Callable[[tuple[float, np.ndarray, np.ndarray]], object], data: list, repeats: int = 5,
-             clock: Callable[[], float] = time.perf_counter) -> float:
+def _best_of(
+    fn: Callable[[tuple[float, np.ndarray, np.ndarray]], object],
+    data: list,
+    repeats: int = 5,
+    clock: Callable[[], float] = time.perf_counter,
+) -> float:
     """Median-of-repeats mean time per call (seconds of ``clock``) over ``data``."""
     fn(data[0])
     times = []
@@ -104,7 +108,17 @@ def cvxpy_parametric_solver() -> Callable:
     ke = PMAX * DT / CAP * ETA
     u, g, e, x = cp.Variable(H), cp.Variable(H), cp.Variable(H), cp.Variable(H + 1)
     soc, w, price, gmax = cp.Parameter(), cp.Parameter(H), cp.Parameter(H), cp.Parameter(H, nonneg=True)
-    cons = [x[0] == soc, x[1:] == x[:-1] + ke * u + w + g - e, u >= 0, u <= 1, g >= 0, g <= gmax, e >= 0, x[1:] >= 0, x[1:] <= 1]
+    cons = [
+        x[0] == soc,
+        x[1:] == x[:-1] + ke * u + w + g - e,
+        u >= 0,
+        u <= 1,
+        g >= 0,
+        g <= gmax,
+        e >= 0,
+        x[1:] >= 0,
+        x[1:] <= 1,
+    ]
     obj = cp.Minimize(price @ (PMAX * DT * u) + price @ (CAP * g) + LAM * cp.sum(e) + RHO * cp.sum_squares(u))
     prob = cp.Problem(obj, cons)
 
@@ -144,9 +158,24 @@ def cvxpy_scenario_solver() -> Callable:
     U, G, E, X = cp.Variable((S, H)), cp.Variable((S, H)), cp.Variable((S, H)), cp.Variable((S, H + 1))
     soc, W, gmax = cp.Parameter(), cp.Parameter((S, H)), cp.Parameter((S, H), nonneg=True)
     cu, cg, ce, sq = cp.Parameter((S, H)), cp.Parameter((S, H)), cp.Parameter((S, H)), cp.Parameter((S, H), nonneg=True)
-    cons = [X[:, 0] == soc, X[:, 1:] == X[:, :-1] + ke * U + W + G - E, U >= 0, U <= 1, G >= 0, G <= gmax, E >= 0,
-            X[:, 1:] >= 0, X[:, 1:] <= 1, U[1:, 0] == U[0, 0]]
-    obj = cp.sum(cp.multiply(cu, U)) + cp.sum(cp.multiply(cg, G)) + cp.sum(cp.multiply(ce, E)) + RHO * cp.sum_squares(cp.multiply(sq, U))
+    cons = [
+        X[:, 0] == soc,
+        X[:, 1:] == X[:, :-1] + ke * U + W + G - E,
+        U >= 0,
+        U <= 1,
+        G >= 0,
+        gmax >= G,
+        E >= 0,
+        X[:, 1:] >= 0,
+        X[:, 1:] <= 1,
+        U[1:, 0] == U[0, 0],
+    ]
+    obj = (
+        cp.sum(cp.multiply(cu, U))
+        + cp.sum(cp.multiply(cg, G))
+        + cp.sum(cp.multiply(ce, E))
+        + RHO * cp.sum_squares(cp.multiply(sq, U))
+    )
     prob = cp.Problem(cp.Minimize(obj), cons)
     assert prob.is_dpp()
 
@@ -171,7 +200,9 @@ def scenario_rows() -> list[str]:
     import instructmpc as im
 
     data = _scenario_instances(100)
-    mpc = im.BatteryMpc(horizon=H, capacity_kwh=CAP, max_power_kw=PMAX, dt_h=DT, efficiency=ETA, spill_penalty=LAM, regularization=RHO)
+    mpc = im.BatteryMpc(
+        horizon=H, capacity_kwh=CAP, max_power_kw=PMAX, dt_h=DT, efficiency=ETA, spill_penalty=LAM, regularization=RHO
+    )
     cv = cvxpy_scenario_solver()
     agree_cost, agree_u0 = 0.0, 0.0
     for d in data[:10]:
@@ -183,11 +214,16 @@ def scenario_rows() -> list[str]:
     ours = lambda d: mpc.solve_scenarios(*d)  # noqa: E731
     # Interleaved, wall clock and process CPU time (the latter is less sensitive to other load).
     t_ours, t_cvx = _best_of(ours, data), _best_of(cv, data[:30], repeats=3)
-    c_ours, c_cvx = _best_of(ours, data, clock=time.process_time), _best_of(cv, data[:30], repeats=3, clock=time.process_time)
+    c_ours, c_cvx = (
+        _best_of(ours, data, clock=time.process_time),
+        _best_of(cv, data[:30], repeats=3, clock=time.process_time),
+    )
     inner = float(np.median(cv.clarabel_seconds))  # type: ignore[attr-defined]
     return [
-        f"scenario same optimum as cvxpy: max |dJ| / max(1, |J|) = {agree_cost:.1e}, max |du0| = {agree_u0:.1e} (10 instances)",
-        f"scenario BatteryMpc.solve_scenarios S={S_SCEN} h={H}  wall {t_ours * 1e3:7.3f} ms  cpu {c_ours * 1e3:7.3f} ms  ({iters:.1f} IPM iterations)",
+        f"scenario same optimum as cvxpy: max |dJ| / max(1, |J|) = {agree_cost:.1e}, "
+        f"max |du0| = {agree_u0:.1e} (10 instances)",
+        f"scenario BatteryMpc.solve_scenarios S={S_SCEN} h={H}  wall {t_ours * 1e3:7.3f} ms  "
+        f"cpu {c_ours * 1e3:7.3f} ms  ({iters:.1f} IPM iterations)",
         f"scenario cvxpy Parameters re-solve          wall {t_cvx * 1e3:7.3f} ms  cpu {c_cvx * 1e3:7.3f} ms  "
         f"ratio {t_cvx / t_ours:.1f}x wall, {c_cvx / c_ours:.1f}x cpu (goal >= 5x)",
         f"scenario   of which Clarabel's solve of cvxpy's (e, equality) form {inner * 1e3:7.3f} ms (median, wall)",
@@ -212,21 +248,28 @@ def main() -> None:
         return
 
     data = _instances(200)
-    mpc = im.BatteryMpc(horizon=H, capacity_kwh=CAP, max_power_kw=PMAX, dt_h=DT, efficiency=ETA, spill_penalty=LAM, regularization=RHO)
+    mpc = im.BatteryMpc(
+        horizon=H, capacity_kwh=CAP, max_power_kw=PMAX, dt_h=DT, efficiency=ETA, spill_penalty=LAM, regularization=RHO
+    )
     cl, cv = clarabel_python_solver(), cvxpy_parametric_solver()
-    agree = max(max(abs(mpc.solve(*d).cost - cl(d)), abs(mpc.solve(*d).cost - cv(d))) / max(1.0, abs(cl(d))) for d in data[:10])
+    agree = max(
+        max(abs(mpc.solve(*d).cost - cl(d)), abs(mpc.solve(*d).cost - cv(d))) / max(1.0, abs(cl(d))) for d in data[:10]
+    )
     t_ours = _best_of(lambda d: mpc.solve(*d), data)
     t_cl = _best_of(cl, data)
     t_cvx = _best_of(cv, data[:50], repeats=3)
     print(f"battery  same optimum in all three: max |diff| / max(1, |J|) = {agree:.1e} (10 instances)")
     print(f"battery  BatteryMpc.solve h={H}           {t_ours * 1e3:8.3f} ms")
     print(f"battery  clarabel python setup+solve     {t_cl * 1e3:8.3f} ms   ratio {t_cl / t_ours:6.1f}x (goal >= 3x)")
-    print(f"battery  cvxpy Parameters re-solve       {t_cvx * 1e3:8.3f} ms   ratio {t_cvx / t_ours:6.1f}x (goal >= 10x)")
+    print(
+        f"battery  cvxpy Parameters re-solve       {t_cvx * 1e3:8.3f} ms   ratio {t_cvx / t_ours:6.1f}x (goal >= 10x)"
+    )
     for line in scenario_rows():
         print("battery  " + line)
     try:
         secs, days = closed_loop_seconds(500)
-        print(f"battery  {days}-day closed loop, no LM        {secs:8.2f} s   per method, {days * 24} solves (goal <= 10 s)")
+        per = f"per method, {days * 24} solves (goal <= 10 s)"
+        print(f"battery  {days}-day closed loop, no LM        {secs:8.2f} s   {per}")
     except ImportError as exc:  # the experiment module is not there yet
         print(f"battery  500-day closed loop: skipped ({exc})")
 

@@ -16,18 +16,32 @@ cp = pytest.importorskip("cvxpy")
 CAP, PMAX, DT, ETA, LAM, RHO = 20.0, 5.0, 1.0, 0.92, 0.05, 1e-3
 
 
-def cvxpy_reference(h: int, soc: float, w: np.ndarray, prices: np.ndarray, *, cap: float = CAP, pmax: float = PMAX,
-                    dt: float = DT, eta: float = ETA, lam: float = LAM, rho: float = RHO) -> tuple[float, np.ndarray]:
+def cvxpy_reference(
+    h: int,
+    soc: float,
+    w: np.ndarray,
+    prices: np.ndarray,
+    *,
+    cap: float = CAP,
+    pmax: float = PMAX,
+    dt: float = DT,
+    eta: float = ETA,
+    lam: float = LAM,
+    rho: float = RHO,
+) -> tuple[float, np.ndarray]:
     """The QP of docs/energy.md written from the text, not from the Rust code: (optimal objective, u)."""
     kappa = pmax * dt / cap
     u, g, e, x = cp.Variable(h), cp.Variable(h), cp.Variable(h), cp.Variable(h + 1)
     cons = [
         x[0] == soc,
         x[1:] == x[:-1] + kappa * eta * u + w + g - e,
-        u >= 0, u <= 1,
-        g >= 0, g <= np.maximum(0.0, -w),
+        u >= 0,
+        u <= 1,
+        g >= 0,
+        g <= np.maximum(0.0, -w),
         e >= 0,
-        x[1:] >= 0, x[1:] <= 1,
+        x[1:] >= 0,
+        x[1:] <= 1,
     ]
     obj = cp.sum(cp.multiply(prices, pmax * dt * u + cap * g)) + lam * cp.sum(e) + rho * cp.sum_squares(u)
     prob = cp.Problem(cp.Minimize(obj), cons)
@@ -50,8 +64,15 @@ def test_optimum_matches_cvxpy_on_random_instances() -> None:
     for trial in range(60):
         h = int(rng.choice([1, 2, 5, 12, 24]))
         soc, w, prices = _instance(rng, h)
-        mpc = im.BatteryMpc(horizon=h, capacity_kwh=CAP, max_power_kw=PMAX, dt_h=DT, efficiency=ETA,
-                            spill_penalty=LAM, regularization=RHO)
+        mpc = im.BatteryMpc(
+            horizon=h,
+            capacity_kwh=CAP,
+            max_power_kw=PMAX,
+            dt_h=DT,
+            efficiency=ETA,
+            spill_penalty=LAM,
+            regularization=RHO,
+        )
         plan = mpc.solve(soc, w, prices)
         assert plan.status == "solved", plan
         ref, u_ref = cvxpy_reference(h, soc, w, prices)
@@ -60,11 +81,21 @@ def test_optimum_matches_cvxpy_on_random_instances() -> None:
         worst = max(worst, abs(plan.cost - ref) / max(abs(ref), 1e-300)) if abs(ref) > 1e-6 else worst
         # The plan is feasible for the QP and its reported cost is its objective.
         kappa = PMAX * DT / CAP
-        np.testing.assert_allclose(plan.soc[1:], plan.soc[:-1] + kappa * ETA * plan.u + w + plan.grid_serve - plan.spill, atol=1e-7)
+        np.testing.assert_allclose(
+            plan.soc[1:], plan.soc[:-1] + kappa * ETA * plan.u + w + plan.grid_serve - plan.spill, atol=1e-7
+        )
         assert plan.soc[0] == soc
         assert np.all((plan.u >= 0) & (plan.u <= 1)) and np.all((plan.soc >= 0) & (plan.soc <= 1))
-        assert np.all(plan.grid_serve >= 0) and np.all(plan.grid_serve <= np.maximum(0, -w) + 1e-12) and np.all(plan.spill >= 0)
-        obj = float(np.sum(prices * (PMAX * DT * plan.u + CAP * plan.grid_serve)) + LAM * plan.spill.sum() + RHO * np.sum(plan.u**2))
+        assert (
+            np.all(plan.grid_serve >= 0)
+            and np.all(plan.grid_serve <= np.maximum(0, -w) + 1e-12)
+            and np.all(plan.spill >= 0)
+        )
+        obj = float(
+            np.sum(prices * (PMAX * DT * plan.u + CAP * plan.grid_serve))
+            + LAM * plan.spill.sum()
+            + RHO * np.sum(plan.u**2)
+        )
         assert math.isclose(plan.cost, obj, rel_tol=1e-12, abs_tol=1e-12)
         # u is unique (rho > 0): it agrees with cvxpy's up to solver tolerance.
         np.testing.assert_allclose(plan.u, u_ref, atol=2e-4)
@@ -81,7 +112,15 @@ def test_optimum_matches_cvxpy_on_random_instances() -> None:
 def test_in_place_updates_equal_fresh_solver() -> None:
     """One solver re-used over many solves gives the same optimum as a freshly built one."""
     rng = np.random.default_rng(3)
-    kw = dict(horizon=24, capacity_kwh=CAP, max_power_kw=PMAX, dt_h=DT, efficiency=ETA, spill_penalty=LAM, regularization=RHO)
+    kw = {
+        "horizon": 24,
+        "capacity_kwh": CAP,
+        "max_power_kw": PMAX,
+        "dt_h": DT,
+        "efficiency": ETA,
+        "spill_penalty": LAM,
+        "regularization": RHO,
+    }
     reused = im.BatteryMpc(**kw)
     for _ in range(20):
         soc, w, prices = _instance(rng, 24)
@@ -102,23 +141,23 @@ def test_non_contiguous_and_list_inputs() -> None:
 @pytest.mark.parametrize(
     ("kwargs", "exc", "arg"),
     [
-        (dict(horizon=0), InvalidHorizonError, "horizon"),
-        (dict(horizon=-3), InvalidHorizonError, "horizon"),
-        (dict(horizon=2.0), InvalidParameterError, "horizon"),
-        (dict(capacity_kwh=0.0), InvalidParameterError, "capacity_kwh"),
-        (dict(capacity_kwh=-1.0), InvalidParameterError, "capacity_kwh"),
-        (dict(capacity_kwh=float("nan")), InvalidParameterError, "capacity_kwh"),
-        (dict(max_power_kw=0.0), InvalidParameterError, "max_power_kw"),
-        (dict(dt_h=float("inf")), InvalidParameterError, "dt_h"),
-        (dict(efficiency=1.2), InvalidParameterError, "efficiency"),
-        (dict(efficiency=0.0), InvalidParameterError, "efficiency"),
-        (dict(spill_penalty=-1.0), InvalidParameterError, "spill_penalty"),
-        (dict(regularization=0.0), InvalidParameterError, "regularization"),
-        (dict(max_iter=0), InvalidParameterError, "max_iter"),
+        ({"horizon": 0}, InvalidHorizonError, "horizon"),
+        ({"horizon": -3}, InvalidHorizonError, "horizon"),
+        ({"horizon": 2.0}, InvalidParameterError, "horizon"),
+        ({"capacity_kwh": 0.0}, InvalidParameterError, "capacity_kwh"),
+        ({"capacity_kwh": -1.0}, InvalidParameterError, "capacity_kwh"),
+        ({"capacity_kwh": float("nan")}, InvalidParameterError, "capacity_kwh"),
+        ({"max_power_kw": 0.0}, InvalidParameterError, "max_power_kw"),
+        ({"dt_h": float("inf")}, InvalidParameterError, "dt_h"),
+        ({"efficiency": 1.2}, InvalidParameterError, "efficiency"),
+        ({"efficiency": 0.0}, InvalidParameterError, "efficiency"),
+        ({"spill_penalty": -1.0}, InvalidParameterError, "spill_penalty"),
+        ({"regularization": 0.0}, InvalidParameterError, "regularization"),
+        ({"max_iter": 0}, InvalidParameterError, "max_iter"),
     ],
 )
 def test_bad_parameters_raise_value_errors(kwargs: dict, exc: type, arg: str) -> None:
-    full = dict(horizon=4, capacity_kwh=10.0, max_power_kw=2.0) | kwargs
+    full = {"horizon": 4, "capacity_kwh": 10.0, "max_power_kw": 2.0} | kwargs
     with pytest.raises(exc, match=arg) as info:
         im.BatteryMpc(**full)
     assert isinstance(info.value, ValueError) and isinstance(info.value, im.MpcError)

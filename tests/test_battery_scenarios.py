@@ -18,8 +18,16 @@ CAP, PMAX, DT, ETA, LAM, RHO = 20.0, 5.0, 1.0, 0.92, 0.05, 1e-3
 
 
 def _mpc(h: int, **kw: object) -> im.BatteryMpc:
-    return im.BatteryMpc(horizon=h, capacity_kwh=CAP, max_power_kw=PMAX, dt_h=DT, efficiency=ETA,
-                         spill_penalty=LAM, regularization=RHO, **kw)
+    return im.BatteryMpc(
+        horizon=h,
+        capacity_kwh=CAP,
+        max_power_kw=PMAX,
+        dt_h=DT,
+        efficiency=ETA,
+        spill_penalty=LAM,
+        regularization=RHO,
+        **kw,
+    )
 
 
 def cvxpy_two_stage(soc: float, w: np.ndarray, p: np.ndarray, prices: np.ndarray) -> tuple[float, float]:
@@ -37,10 +45,13 @@ def cvxpy_two_stage(soc: float, w: np.ndarray, p: np.ndarray, prices: np.ndarray
         cons += [
             x[0] == soc,
             x[1:] == x[:-1] + kappa * ETA * u + w[s] + g - e,
-            u >= 0, u <= 1,
-            g >= 0, g <= np.maximum(0.0, -w[s]),
+            u >= 0,
+            u <= 1,
+            g >= 0,
+            g <= np.maximum(0.0, -w[s]),
             e >= 0,
-            x[1:] >= 0, x[1:] <= 1,
+            x[1:] >= 0,
+            x[1:] <= 1,
         ]
         J = cp.sum(cp.multiply(prices, PMAX * DT * u + CAP * g)) + LAM * cp.sum(e) + RHO * cp.sum_squares(u)
         obj = obj + p[s] * J
@@ -68,12 +79,17 @@ def _check_plan(plan: im.BatteryScenarioPlan, soc: float, w: np.ndarray, p: np.n
     assert plan.grid_serve.shape == (S, h) and plan.spill.shape == (S, h) and plan.scenario_costs.shape == (S,)
     np.testing.assert_allclose(plan.weights, p / p.sum(), rtol=1e-14)
     assert np.all(plan.u[:, 0] == plan.u0) and np.all(plan.soc[:, 0] == soc)
-    np.testing.assert_allclose(plan.soc[:, 1:], plan.soc[:, :-1] + kappa * ETA * plan.u + w + plan.grid_serve - plan.spill,
-                               atol=1e-7)
+    np.testing.assert_allclose(
+        plan.soc[:, 1:], plan.soc[:, :-1] + kappa * ETA * plan.u + w + plan.grid_serve - plan.spill, atol=1e-7
+    )
     assert np.all((plan.u >= 0) & (plan.u <= 1)) and np.all((plan.soc >= 0) & (plan.soc <= 1))
     assert np.all(plan.grid_serve >= 0) and np.all(plan.grid_serve <= np.maximum(0, -w) + 1e-12)
     assert np.all(plan.spill >= 0)
-    J = (prices * (PMAX * DT * plan.u + CAP * plan.grid_serve)).sum(1) + LAM * plan.spill.sum(1) + RHO * (plan.u**2).sum(1)
+    J = (
+        (prices * (PMAX * DT * plan.u + CAP * plan.grid_serve)).sum(1)
+        + LAM * plan.spill.sum(1)
+        + RHO * (plan.u**2).sum(1)
+    )
     np.testing.assert_allclose(plan.scenario_costs, J, rtol=1e-12, atol=1e-12)
     assert math.isclose(plan.cost, float(plan.weights @ J), rel_tol=1e-12, abs_tol=1e-12)
 
@@ -103,17 +119,27 @@ def test_hedging_differs_from_the_mean_and_is_bounded_by_perfect_information() -
     p = np.array([0.5, 0.5])
     mpc = _mpc(h)
     plan = mpc.solve_scenarios(0.2, w, p, prices)
-    bound = sum(pi * _mpc(h).solve(0.2, ws, prices).cost for pi, ws in zip(p, w))
+    bound = sum(pi * _mpc(h).solve(0.2, ws, prices).cost for pi, ws in zip(p, w, strict=True))
     assert plan.cost >= bound - 1e-7
     u0_mean = _mpc(h).solve(0.2, p @ w, prices).u[0]
 
     # the expected cost of fixing u0 to the mean-forecast decision, recourse optimal per scenario
     kappa = PMAX * DT / CAP
     total = 0.0
-    for pi, ws in zip(p, w):
+    for pi, ws in zip(p, w, strict=True):
         u, g, e, x = cp.Variable(h), cp.Variable(h), cp.Variable(h), cp.Variable(h + 1)
-        cons = [x[0] == 0.2, x[1:] == x[:-1] + kappa * ETA * u + ws + g - e, u >= 0, u <= 1, g >= 0,
-                g <= np.maximum(0, -ws), e >= 0, x[1:] >= 0, x[1:] <= 1, u[0] == u0_mean]
+        cons = [
+            x[0] == 0.2,
+            x[1:] == x[:-1] + kappa * ETA * u + ws + g - e,
+            u >= 0,
+            u <= 1,
+            g >= 0,
+            g <= np.maximum(0, -ws),
+            e >= 0,
+            x[1:] >= 0,
+            x[1:] <= 1,
+            u[0] == u0_mean,
+        ]
         J = cp.sum(cp.multiply(prices, PMAX * DT * u + CAP * g)) + LAM * cp.sum(e) + RHO * cp.sum_squares(u)
         prob = cp.Problem(cp.Minimize(J), cons)
         prob.solve(solver=cp.CLARABEL)
@@ -215,8 +241,9 @@ GOOD_W = [[0.0] * H4, [-0.1] * H4]
         (0.5, [["a"] * H4] * 2, [1, 1], [1.0] * H4, InvalidParameterError, "w_scen"),
     ],
 )
-def test_bad_inputs_raise_typed_value_errors(soc: object, w: object, p: object, prices: object, exc: type,
-                                             arg: str) -> None:
+def test_bad_inputs_raise_typed_value_errors(
+    soc: object, w: object, p: object, prices: object, exc: type, arg: str
+) -> None:
     mpc = _mpc(H4)
     with pytest.raises(exc, match=arg) as info:
         mpc.solve_scenarios(soc, w, p, prices)

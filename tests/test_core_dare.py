@@ -105,7 +105,7 @@ def test_hard_cases_match_scipy(name: str, robot_lq) -> None:
 
 
 @pytest.mark.parametrize(
-    "A,B,Q",
+    ("A", "B", "Q"),
     [
         # Unstable mode that B cannot reach.
         (np.diag([2.0, 1.5]), np.array([[1.0], [0.0]]), np.eye(2)),
@@ -145,6 +145,6 @@ def test_bad_inputs(robot_lq) -> None:
 
 
 def test_integer_and_list_inputs_are_converted(robot_lq) -> None:
-    A, B, Q, R = robot_lq
+    A, B, _, R = robot_lq
     P = im.solve_dare(A.tolist(), B, np.eye(4, dtype=np.int64), R.astype(np.float32))
     assert np.allclose(P, sl.solve_discrete_are(A, B, np.eye(4), R.astype(np.float32).astype(float)), rtol=1e-8)

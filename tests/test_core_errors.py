@@ -69,8 +69,9 @@ def test_exception_classes_are_imported_once(monkeypatch: pytest.MonkeyPatch) ->
 
 
 ALL_CLASSES = [getattr(errors, n) for n in errors.__all__] + [
-    getattr(l2d_errors, n) for n in l2d_errors.__all__ if issubclass(getattr(l2d_errors, n), Exception)
-    and not issubclass(getattr(l2d_errors, n), Warning)
+    getattr(l2d_errors, n)
+    for n in l2d_errors.__all__
+    if issubclass(getattr(l2d_errors, n), Exception) and not issubclass(getattr(l2d_errors, n), Warning)
 ]
 
 

@@ -26,8 +26,10 @@ def arrays(max_dims: int = 4) -> st.SearchStrategy[Any]:
         dtype=st.sampled_from([np.float64, np.float32, np.int64, np.bool_]),
         shape=hnp.array_shapes(min_dims=0, max_dims=max_dims, min_side=0, max_side=5),
         elements=None,
-    ).map(lambda a: a if a.dtype != np.float64 else a)
-    f64 = hnp.arrays(np.float64, hnp.array_shapes(min_dims=0, max_dims=max_dims, min_side=0, max_side=5), elements=floats)
+    )
+    f64 = hnp.arrays(
+        np.float64, hnp.array_shapes(min_dims=0, max_dims=max_dims, min_side=0, max_side=5), elements=floats
+    )
     odd = st.sampled_from([None, "abc", [[1, 2], [3]], np.array([1j]), object(), 3, 2.5])
     return st.one_of(f64, f64, arr, odd)
 
@@ -40,7 +42,8 @@ def call(f, *args, **kw) -> None:
     try:
         f(*args, **kw)
     except im.MpcError as e:
-        assert str(e), "typed errors carry a message"
+        if not str(e):  # typed errors carry a message
+            raise AssertionError(f"{type(e).__name__} without a message") from e
     except TypeError:
         # Wrong Python types for non-array parameters (e.g. a str for threads) stay TypeErrors.
         pass
@@ -51,7 +54,11 @@ def test_fuzz_solve_dare_any_input(A, B, Q, R) -> None:
     call(im.solve_dare, A, B, Q, R)
 
 
-@given(st.integers(1, 5).flatmap(lambda n: st.tuples(square(n), hnp.arrays(np.float64, (n, 2), elements=floats), square(n), square(2))))
+@given(
+    st.integers(1, 5).flatmap(
+        lambda n: st.tuples(square(n), hnp.arrays(np.float64, (n, 2), elements=floats), square(n), square(2))
+    )
+)
 def test_fuzz_solve_dare_well_shaped(mats) -> None:
     call(im.solve_dare, *mats)
 
@@ -77,9 +84,9 @@ def episode(e: int | None = None) -> st.SearchStrategy[tuple[np.ndarray, np.ndar
     def build(T: int, dx: int, dk: int, dn: int):
         lead = () if e is None else (e,)
         return st.tuples(
-            hnp.arrays(np.float64, lead + (4 + dx,), elements=floats),
-            hnp.arrays(np.float64, lead + (T, 4), elements=floats),
-            hnp.arrays(np.float64, lead + (T, 3 + dk, 4 + dn), elements=floats),
+            hnp.arrays(np.float64, (*lead, 4 + dx), elements=floats),
+            hnp.arrays(np.float64, (*lead, T, 4), elements=floats),
+            hnp.arrays(np.float64, (*lead, T, 3 + dk, 4 + dn), elements=floats),
         )
 
     off = st.sampled_from([0, 0, 0, 0, 1, -1])
@@ -134,13 +141,18 @@ def test_fuzz_battery_solve(soc, w_hat, prices) -> None:
         assert np.all(np.isfinite(part))
 
 
-@given(st.tuples(st.integers(1, 4), st.integers(0, 8), st.integers(0, 4), st.integers(1, 3)).flatmap(
-    lambda a: st.tuples(
-        hnp.arrays(np.float64, (a[0], a[1], 4), elements=floats),
-        hnp.arrays(np.float64, (a[0], a[1], a[3] + a[2] % 2), elements=floats),
-        hnp.arrays(np.float64, (a[3], 3, 4 - a[2] // 4), elements=floats),
-    )
-), st.sampled_from(["tailored", "mse", "mae", "l2", 3]), scalars, scalars)
+@given(
+    st.tuples(st.integers(1, 4), st.integers(0, 8), st.integers(0, 4), st.integers(1, 3)).flatmap(
+        lambda a: st.tuples(
+            hnp.arrays(np.float64, (a[0], a[1], 4), elements=floats),
+            hnp.arrays(np.float64, (a[0], a[1], a[3] + a[2] % 2), elements=floats),
+            hnp.arrays(np.float64, (a[3], 3, 4 - a[2] // 4), elements=floats),
+        )
+    ),
+    st.sampled_from(["tailored", "mse", "mae", "l2", 3]),
+    scalars,
+    scalars,
+)
 def test_fuzz_theory_core(data, loss, radius, grad_bound) -> None:
     w, phi, theta0 = data
     core = TheoryCore(MPC.A, MPC.B, MPC.Q, MPC.R, 3)

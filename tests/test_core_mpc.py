@@ -3,6 +3,8 @@ problem, scipy's DARE, the cost-gap identity, and the offline optimum as one big
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 import scipy.linalg as sl
@@ -168,11 +170,13 @@ def test_more_exact_predictions_never_hurt(robot_lq) -> None:
     T = 240
     w = robot_wind(T, rng)
     x0 = np.zeros(4)
-    costs = [im.LqMpc(*robot_lq, horizon=k).rollout(x0, w, im.perfect_predictions(w, k)).total_cost for k in range(1, 11)]
+    costs = [
+        im.LqMpc(*robot_lq, horizon=k).rollout(x0, w, im.perfect_predictions(w, k)).total_cost for k in range(1, 11)
+    ]
     classic = im.LqMpc(*robot_lq, horizon=1).rollout(x0, w, np.zeros((T, 1, 4))).total_cost
     J = im.LqMpc(*robot_lq, horizon=1).optimal_cost(x0, w)
     assert classic > costs[0]
-    assert all(a >= b - 1e-9 for a, b in zip(costs, costs[1:]))
+    assert all(a >= b - 1e-9 for a, b in itertools.pairwise(costs))
     assert costs[-1] >= J - 1e-9
 
 
@@ -216,7 +220,7 @@ def test_rollout_batch_equals_single_rollouts_and_threads(mpc) -> None:
 def test_bad_inputs_name_the_argument(mpc) -> None:
     T = 5
     w, w_hat, x0 = np.zeros((T, 4)), np.zeros((T, K, 4)), np.zeros(4)
-    with pytest.raises(im.ShapeError, match="w_hat.*horizon"):
+    with pytest.raises(im.ShapeError, match=r"w_hat.*horizon"):
         mpc.rollout(x0, w, np.zeros((T, K - 1, 4)))
     with pytest.raises(im.ShapeError, match="w_hat"):
         mpc.rollout(x0, w, np.zeros((T + 1, K, 4)))

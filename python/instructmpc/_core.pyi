@@ -1,19 +1,19 @@
 """Type stubs of the Rust extension ``instructmpc._core``."""
 
-from typing import Optional, final
+from typing import final
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = [
-    "solve_dare",
-    "LqMpc",
-    "RolloutResult",
     "BatteryMpc",
     "BatteryPlan",
     "BatteryScenarioPlan",
+    "LqMpc",
+    "RolloutResult",
     "TheoryCore",
     "__version__",
+    "solve_dare",
 ]
 
 __version__: str
@@ -42,7 +42,7 @@ class RolloutResult:
 class LqMpc:
     """Closed-form unconstrained LQ MPC with terminal cost P (the DARE solution)."""
 
-    def __new__(cls, A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike, horizon: int) -> "LqMpc":
+    def __new__(cls, A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike, horizon: int) -> LqMpc:
         """Solves the DARE and precomputes K, F, S, H and the gains G_j for horizon k >= 1."""
     @property
     def horizon(self) -> int: ...
@@ -71,11 +71,13 @@ class LqMpc:
     @property
     def gains(self) -> NDArray[np.float64]:
         """(k, m, n) feed-forward gains G_j = S^{-1} B' (F')^j P."""
-    def act(self, x: ArrayLike, w_hat: Optional[ArrayLike] = None) -> NDArray[np.float64]:
+    def act(self, x: ArrayLike, w_hat: ArrayLike | None = None) -> NDArray[np.float64]:
         """Input (m,) at state x (n,) with predictions w_hat (h, n), 0 <= h <= k."""
     def rollout(self, x0: ArrayLike, w: ArrayLike, w_hat: ArrayLike) -> RolloutResult:
         """Closed loop from x0 (n,) under w (T, n) with predictions w_hat (T, k, n)."""
-    def rollout_batch(self, x0: ArrayLike, w: ArrayLike, w_hat: ArrayLike, threads: Optional[int] = None) -> NDArray[np.float64]:
+    def rollout_batch(
+        self, x0: ArrayLike, w: ArrayLike, w_hat: ArrayLike, threads: int | None = None
+    ) -> NDArray[np.float64]:
         """Total costs (E,) of E episodes: x0 (E, n), w (E, T, n), w_hat (E, T, k, n)."""
     def optimal_cost(self, x0: ArrayLike, w: ArrayLike) -> float:
         """Offline optimum J*: every future disturbance known."""
@@ -127,12 +129,12 @@ class BatteryMpc:
         horizon: int,
         capacity_kwh: float,
         max_power_kw: float,
-        dt_h: Optional[float] = None,
-        efficiency: Optional[float] = None,
-        spill_penalty: Optional[float] = None,
-        regularization: Optional[float] = None,
-        max_iter: Optional[int] = None,
-    ) -> "BatteryMpc":
+        dt_h: float | None = None,
+        efficiency: float | None = None,
+        spill_penalty: float | None = None,
+        regularization: float | None = None,
+        max_iter: int | None = None,
+    ) -> BatteryMpc:
         """Defaults (None): dt_h 1.0, efficiency 0.95, spill_penalty 0.01, regularization 1e-3, max_iter 200."""
     @property
     def horizon(self) -> int: ...
@@ -157,7 +159,9 @@ class BatteryMpc:
         """Forget the previous plan (a failed solve then falls back to u = 0)."""
     def solve(self, soc: float, w_hat: ArrayLike, prices: ArrayLike) -> BatteryPlan:
         """Plan at SoC ``soc`` with predictions ``w_hat`` (h,) in SoC units and ``prices`` (h,) per kWh."""
-    def solve_scenarios(self, soc: float, w_scen: ArrayLike, weights: ArrayLike, prices: ArrayLike) -> BatteryScenarioPlan:
+    def solve_scenarios(
+        self, soc: float, w_scen: ArrayLike, weights: ArrayLike, prices: ArrayLike
+    ) -> BatteryScenarioPlan:
         """Two-stage plan over scenarios ``w_scen`` (S, h) with weights (S,) (normalised) and a
         shared first charging rate; minimises the expected objective. S = 1 equals ``solve``."""
 
@@ -211,10 +215,10 @@ class TheoryCore:
     ``ŵ_{t+j|t} = Σ_i φ_{t,i} θ[i, j, :]`` with θ of shape (p, k, n).
     """
 
-    def __new__(cls, A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike, horizon: int) -> "TheoryCore":
+    def __new__(cls, A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike, horizon: int) -> TheoryCore:
         """Builds its own :class:`LqMpc` (DARE solve, gains); see ``from_mpc`` to share one."""
     @staticmethod
-    def from_mpc(mpc: LqMpc) -> "TheoryCore":
+    def from_mpc(mpc: LqMpc) -> TheoryCore:
         """A core over ``mpc``'s gains (no second DARE solve); ``core.mpc is mpc``."""
     @property
     def mpc(self) -> LqMpc:
@@ -225,7 +229,9 @@ class TheoryCore:
     def state_dim(self) -> int: ...
     def disturbance_sums(self, w: ArrayLike) -> NDArray[np.float64]:
         """(T+1, n) ``v_t = Σ_{τ≥t} (F')^{τ−t} P w_τ`` for w (T, n); ``v_T = 0``."""
-    def loss_grad(self, loss: str, w_window: ArrayLike, phi: ArrayLike, theta: ArrayLike) -> tuple[float, NDArray[np.float64]]:
+    def loss_grad(
+        self, loss: str, w_window: ArrayLike, phi: ArrayLike, theta: ArrayLike
+    ) -> tuple[float, NDArray[np.float64]]:
         """``(L(θ), ∇_θ L(θ))`` of one window: loss 'tailored' | 'mse' | 'mae', w_window (h, n)
         with 1 <= h <= k, phi (p,), theta (p, k, n); the gradient has shape (p, k, n)."""
     def online_batch(
@@ -236,7 +242,7 @@ class TheoryCore:
         theta0: ArrayLike,
         radius: float,
         grad_bound: float,
-        threads: Optional[int] = None,
+        threads: int | None = None,
     ) -> dict[str, NDArray[np.float64]]:
         """Delayed projected OGD ``θ_{t+1} = Π(θ_t − η_t ∇L_{t−k+1}(θ_{t−k+1}))``,
         ``η_t = D/(G√(2(2k−1)(t+1)))``, D = 2 radius, G = grad_bound, on E episodes:

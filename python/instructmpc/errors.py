@@ -18,20 +18,20 @@ The one-string form ``Cls(message)`` is accepted too and gives ``argument = None
 
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Any
 
 __all__ = [
-    "MpcError",
-    "ShapeError",
-    "NonFiniteError",
-    "NotPositiveDefiniteError",
+    "ConvergenceError",
+    "InternalError",
     "InvalidHorizonError",
     "InvalidParameterError",
-    "NumericalOverflowError",
+    "MpcError",
+    "NonFiniteError",
+    "NotPositiveDefiniteError",
     "NotStabilizableError",
-    "ConvergenceError",
+    "NumericalOverflowError",
+    "ShapeError",
     "SolverError",
-    "InternalError",
 ]
 
 
@@ -44,10 +44,10 @@ class _StructuredError(Exception):
         message: what is wrong, without the argument's name.
     """
 
-    argument: Optional[str]
+    argument: str | None
     message: str
 
-    def __init__(self, argument: Optional[str], message: Optional[str] = None) -> None:
+    def __init__(self, argument: str | None, message: str | None = None) -> None:
         if message is None:  # the one-string form Cls(message)
             argument, message = None, "" if argument is None else str(argument)
         self.argument = argument
@@ -87,7 +87,7 @@ class NonFiniteError(MpcError, ValueError):
         index: flat (C-order) index of the first non-finite entry, if known.
     """
 
-    def __init__(self, argument: Optional[str], message: Optional[str] = None, index: Optional[int] = None) -> None:
+    def __init__(self, argument: str | None, message: str | None = None, index: int | None = None) -> None:
         self.index = index
         super().__init__(argument, message)
 
@@ -103,7 +103,7 @@ class InvalidHorizonError(MpcError, ValueError):
         value: the rejected horizon, if known.
     """
 
-    def __init__(self, argument: Optional[str], message: Optional[str] = None, value: Optional[int] = None) -> None:
+    def __init__(self, argument: str | None, message: str | None = None, value: int | None = None) -> None:
         self.value = value
         super().__init__(argument, message)
 
@@ -122,10 +122,10 @@ class NotStabilizableError(MpcError, ValueError):
 
     def __init__(
         self,
-        argument: Optional[str],
-        message: Optional[str] = None,
-        residual: Optional[float] = None,
-        spectral_radius: Optional[float] = None,
+        argument: str | None,
+        message: str | None = None,
+        residual: float | None = None,
+        spectral_radius: float | None = None,
     ) -> None:
         self.residual = residual
         self.spectral_radius = spectral_radius
@@ -142,10 +142,10 @@ class ConvergenceError(MpcError, RuntimeError):
 
     def __init__(
         self,
-        argument: Optional[str],
-        message: Optional[str] = None,
-        iterations: Optional[int] = None,
-        residual: Optional[float] = None,
+        argument: str | None,
+        message: str | None = None,
+        iterations: int | None = None,
+        residual: float | None = None,
     ) -> None:
         self.iterations = iterations
         self.residual = residual
@@ -159,7 +159,7 @@ class SolverError(MpcError, RuntimeError):
         status: the solver's own status string, if known.
     """
 
-    def __init__(self, argument: Optional[str], message: Optional[str] = None, status: Optional[str] = None) -> None:
+    def __init__(self, argument: str | None, message: str | None = None, status: str | None = None) -> None:
         self.status = status
         super().__init__(argument, message)
 

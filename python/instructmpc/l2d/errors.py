@@ -8,15 +8,13 @@ field an attribute (``err.argument``, ``err.message``, ...).
 
 from __future__ import annotations
 
-from typing import Optional
-
 from ..errors import _StructuredError
 
 __all__ = [
-    "L2DError",
     "InvalidArgumentError",
-    "ScenarioError",
+    "L2DError",
     "ModelLoadError",
+    "ScenarioError",
     "ScoringError",
     "ScoringFallbackWarning",
 ]
@@ -53,7 +51,7 @@ class ModelLoadError(L2DError, OSError):
         argument: the argument that named the path, if given.
     """
 
-    def __init__(self, path: str, message: Optional[str] = None, argument: Optional[str] = None) -> None:
+    def __init__(self, path: str, message: str | None = None, argument: str | None = None) -> None:
         self.path = path
         super().__init__(argument, "" if message is None else message)
 
