@@ -70,6 +70,9 @@ class LanguageToDistribution:
             unrelated steps).
         safe_scenario: name of the scenario that is safe to assume when nothing is known;
             required by, and only allowed with, ``fallback="safe"``.
+        calibration: content-free contexts (e.g. ``("N/A", "")``) for contextual calibration:
+            ``p(s|c)`` is divided by the model's mean ``p(s|content-free)`` and renormalised,
+            which removes the model's prior bias toward some names (no labels, no training).
     """
 
     def __init__(
@@ -84,6 +87,7 @@ class LanguageToDistribution:
         max_context_chars: int = 2000,
         fallback: Literal["uniform", "safe", "last_good"] = "uniform",
         safe_scenario: str | None = None,
+        calibration: Sequence[str] = (),
     ) -> None:
         if isinstance(scenarios, ScenarioLibrary):
             self.names: tuple[str, ...] = scenarios.names
@@ -100,6 +104,10 @@ class LanguageToDistribution:
             )
         if fallback != "safe" and safe_scenario is not None:
             raise InvalidArgumentError("safe_scenario", f"is only used with fallback='safe' (fallback is {fallback!r})")
+        if isinstance(calibration, str) or not all(isinstance(c, str) for c in calibration):
+            raise InvalidArgumentError("calibration", "expected a sequence of content-free context strings")
+        self.calibration: tuple[str, ...] = tuple(calibration)
+        self._cf_logp: tuple[int, NDArray[np.float64]] | None = None
         if not isinstance(cache_size, int) or cache_size < 0:
             raise InvalidArgumentError("cache_size", f"must be an int >= 0, got {cache_size!r}")
         if not isinstance(max_context_chars, int) or max_context_chars < 1:
@@ -248,7 +256,9 @@ class LanguageToDistribution:
                     out[todo[c]] = prior
                 return out
             z = lp - lp.max(axis=1, keepdims=True)
-            p = np.exp(z)
+            if self.calibration:
+                z = z - self._content_free_logp(version)
+            p = np.exp(z - z.max(axis=1, keepdims=True))
             p /= p.sum(axis=1, keepdims=True)
             self.stats["scored"] += len(uniq)
             for row, c in zip(p, uniq, strict=True):
@@ -259,6 +269,18 @@ class LanguageToDistribution:
                         self._cache.popitem(last=False)
             self._last_good = p[-1].copy()
         return out
+
+    def _content_free_logp(self, version: int) -> NDArray[np.float64]:
+        """``log p̄(s)``: the model's mean probabilities for the content-free contexts
+        (contextual calibration, Zhao et al. 2021: ``p_cal(s|c) ∝ p(s|c) / p̄(s)``), recomputed
+        when the backend's version changes (e.g. after a DPO round)."""
+        if self._cf_logp is None or self._cf_logp[0] != version:
+            cf = [sanitize_context(c, self.max_context_chars) for c in self.calibration]
+            lp = np.asarray(self.backend.score(self.prefix, [self._query(c) for c in cf], self.candidates), dtype=np.float64)
+            q = np.exp(lp - lp.max(axis=1, keepdims=True))
+            q /= q.sum(axis=1, keepdims=True)
+            self._cf_logp = (version, np.log(np.maximum(q.mean(axis=0), 1e-300)))
+        return self._cf_logp[1]
 
     def prefetch(self, contexts: Sequence[str]) -> None:
         """Score (and cache) the distinct contexts in batches, ahead of step-by-step use."""

@@ -177,7 +177,8 @@ class InstructMPC:
         self._mem_rounds: list[dict[str, Any]] = []
         self._episodes = 0
         if run_dir is not None:
-            self._run = RunDir(run_dir, self._modules, settings)
+            joint = None if self._joint is None or self._joint.explicit is None else self._joint.explicit
+            self._run = RunDir(run_dir, self._modules, settings, joint)
             self._episodes = self._run.episodes
             self._restore_adapter()
         else:
@@ -273,7 +274,11 @@ class InstructMPC:
         trajs, baseline = self._step_trajectories(trajectories)
         if self._joint is not None:
             p = self._joint.joint([probs[nm][None] for nm in self._modules])[0]
-            W = self._joint.combine([trajs[nm] for nm in self._modules], baseline)
+            W = (
+                self._joint.combine()
+                if trajectories is None
+                else self._joint.combine([trajs[nm] for nm in self._modules], baseline)
+            )
             names = self._joint.names
         else:
             p, W, names = probs[""], trajs[""], self._modules[""].names

@@ -8,7 +8,9 @@ given the context) and, in the additive model used here, the trajectory
 
 i.e. every module's scenario is the baseline plus its own effect (for the energy application:
 the weather module's trajectories are ``PV_s - mean load``, the event module's ``mean PV - load_s``
-and the baseline ``mean PV - mean load``, so the joint is ``PV_s - load_e``). The closed loop
+and the baseline ``mean PV - mean load``, so the joint is ``PV_s - load_e``). When the effects do
+not add up (the robot: a gust's direction, timing and strength together make one kick), the joint
+trajectories are given explicitly, one per combination, estimated from history. The closed loop
 treats a :class:`JointL2D` as one L2D; preference pairs are formed per module.
 """
 
@@ -34,6 +36,8 @@ class JointL2D:
         modules: ``{module name: LanguageToDistribution}``, in the order of the joint names.
         baseline: ``(k, n)`` the context-free trajectory the modules' effects are added to
             (default zeros: the joint trajectory is the plain sum of the modules').
+        trajectories: ``(S_1, ..., S_m, k, n)`` explicit joint trajectories (instead of the
+            additive model; ``baseline`` is then unused).
         separator: joins module scenario names into joint names (``"sunny" + " " + "normal"``).
     """
 
@@ -42,6 +46,7 @@ class JointL2D:
         modules: Mapping[str, LanguageToDistribution],
         *,
         baseline: ArrayLike | None = None,
+        trajectories: ArrayLike | None = None,
         separator: str = " ",
     ) -> None:
         if not isinstance(modules, Mapping) or len(modules) < 1:
@@ -69,6 +74,13 @@ class JointL2D:
         if base.shape != (k, n) or not np.all(np.isfinite(base)):
             raise InvalidArgumentError("baseline", f"expected a finite array of shape ({k}, {n}), got {base.shape}")
         self.baseline = base
+        self.explicit: NDArray[np.float64] | None = None
+        if trajectories is not None:
+            W = np.array(trajectories, dtype=np.float64)
+            want = (*(len(m.names) for m in mods), k, n)
+            if W.shape != want or not np.all(np.isfinite(W)):
+                raise InvalidArgumentError("trajectories", f"expected a finite array of shape {want}, got {W.shape}")
+            self.explicit = W.reshape(-1, k, n)
         self.separator = separator
         self.names: tuple[str, ...] = tuple(separator.join(c) for c in product(*(m.names for m in mods)))
         if len(set(self.names)) != len(self.names):
@@ -95,7 +107,14 @@ class JointL2D:
         self, module_trajectories: Sequence[ArrayLike] | None = None, baseline: ArrayLike | None = None
     ) -> NDArray[np.float64]:
         """Joint trajectories ``(Π S_i, k', n)`` from per-module ``(S_i, k', n)`` trajectories
-        (default: the modules' own) and a ``(k', n)`` baseline (default: :attr:`baseline`)."""
+        (default: the modules' own) and a ``(k', n)`` baseline (default: :attr:`baseline`); the
+        explicit joint trajectories if they were given."""
+        if self.explicit is not None:
+            if module_trajectories is not None or baseline is not None:
+                raise InvalidArgumentError(
+                    "trajectories", "per-step module trajectories need the additive model (no explicit joint trajectories)"
+                )
+            return self.explicit.copy()
         trajs = [
             np.asarray(t, dtype=np.float64)
             for t in (module_trajectories or [m.trajectories for m in self.modules.values()])

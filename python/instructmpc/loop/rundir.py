@@ -37,29 +37,38 @@ _LOOP = "loop.json"
 _FORMAT = "instructmpc.loop/1"
 
 
-def fingerprint(modules: dict[str, Any]) -> dict[str, Any]:
+def _hash(a: Any) -> str:
+    arr = np.ascontiguousarray(np.round(np.asarray(a, dtype=np.float64), 12))
+    return hashlib.sha256(arr.tobytes() + str(arr.shape).encode()).hexdigest()[:16]
+
+
+def fingerprint(modules: dict[str, Any], joint: Any = None) -> dict[str, Any]:
     """What must not change between a run and its resumption: per module the scenario names, a
-    hash of the scenario trajectories, the prompt prefix and the model's identity."""
+    hash of the scenario trajectories, the prompt prefix and the model's identity (and a hash of
+    explicit joint trajectories, if any)."""
     out: dict[str, Any] = {}
     for name, m in modules.items():
-        traj = np.ascontiguousarray(np.round(np.asarray(m.trajectories, dtype=np.float64), 12))
         backend = m.backend
         out[name] = {
             "scenarios": list(m.names),
-            "trajectories_sha256": hashlib.sha256(traj.tobytes() + str(traj.shape).encode()).hexdigest()[:16],
+            "trajectories_sha256": _hash(m.trajectories),
             "prompt_sha256": hashlib.sha256(m.prefix.encode("utf-8")).hexdigest()[:16],
             "model": str(getattr(backend, "identifier", type(backend).__name__)),
         }
+    if joint is not None:
+        out["<joint>"] = {"scenarios": [], "trajectories_sha256": _hash(joint), "prompt_sha256": "", "model": ""}
     return out
 
 
 class RunDir:
     """Durable storage of one closed-loop run (see the module docstring for the layout)."""
 
-    def __init__(self, path: str | os.PathLike[str], modules: dict[str, Any], settings: dict[str, Any]) -> None:
+    def __init__(
+        self, path: str | os.PathLike[str], modules: dict[str, Any], settings: dict[str, Any], joint: Any = None
+    ) -> None:
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
-        self.fingerprint = fingerprint(modules)
+        self.fingerprint = fingerprint(modules, joint)
         meta_path = self.path / _LOOP
         if meta_path.exists():
             meta = json.loads(meta_path.read_text(encoding="utf-8"))

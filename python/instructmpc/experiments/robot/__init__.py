@@ -1,0 +1,16 @@
+"""``instructmpc robot``: the paper's Application 1 (robot tracking under wind gusts), built on
+:class:`instructmpc.InstructMPC`.
+
+- :mod:`.config`: the experiment's settings;
+- :mod:`.runner`: the methods on the seeded episodes, resume;
+- :mod:`.report`: CSV tables and plots;
+- :mod:`.live`: contexts typed on stdin;
+- :mod:`.cli`: the command line.
+"""
+
+from .cli import register
+from .config import RobotExperimentConfig
+from .live import run_live
+from .runner import METHODS, CrashForTest, EpisodeResult, RobotExperiment
+
+__all__ = ["METHODS", "CrashForTest", "EpisodeResult", "RobotExperiment", "RobotExperimentConfig", "register", "run_live"]

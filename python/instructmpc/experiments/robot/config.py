@@ -1,0 +1,106 @@
+"""Settings of the robot experiment."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+from ...finetune.dpo import DpoSettings
+from ...l2d.errors import InvalidArgumentError
+
+__all__ = ["RobotExperimentConfig", "CALIBRATION_CONTEXTS"]
+
+#: Content-free contexts for contextual calibration (the model's bias with no information).
+CALIBRATION_CONTEXTS: tuple[str, ...] = ("N/A", "", "Nothing to report.")
+
+
+@dataclass(frozen=True)
+class RobotExperimentConfig:
+    """Settings of the robot experiment (defaults: the full run of ``docs/results-robot.md``).
+
+    Attributes:
+        episodes: evaluation episodes per method (same seeds for every method).
+        seed: master seed; episode ``e`` uses ``default_rng([seed, e])``.
+        T: steps per episode.
+        horizon: MPC / scenario horizon k.
+        scenario_set: ``"factored"`` (direction × timing × strength, three L2D modules) or
+            ``"direction"`` (the paper's: one scenario per direction, "the gust hits now").
+        calibration: contextual calibration of the L2D (content-free contexts) for
+            ``instructmpc``; the ``zero_shot`` row is always the paper's uncalibrated template and
+            ``zero_shot_calibrated`` is reported beside it.
+        threshold: new preference pairs per DPO round (the paper: 240).
+        dpo_rounds: maximum number of DPO rounds (``None``: a round every ``threshold`` pairs for
+            the whole run).
+        max_warmup_episodes: closed-loop training episodes (fresh seeds) run before the
+            evaluation episodes.
+        pairs_per_step: pairs per revealed step and module (the closest scenario against the
+            ones the model ranked highest among the worse).
+        balance: class-balance each round's pairs over the chosen scenario.
+        history_episodes: simulated historical episodes the scenario library is estimated from.
+        heldout_episodes: episodes of the held-out (and of the training) paraphrase families
+            used to measure p(true scenario) and accuracy before and after each round.
+        lead_steps: gusts are announced this many steps ahead.
+        distractor_prob: probability of an irrelevant sentence in a context.
+        model: ``None`` (bundled SmolLM2-135M-Instruct), a local checkpoint path or a served
+            model's URL.
+        batch_size: contexts per forward pass.
+        dpo: settings of one DPO round.
+    """
+
+    episodes: int = 20
+    seed: int = 0
+    T: int = 240
+    horizon: int = 10
+    scenario_set: str = "factored"
+    calibration: bool = True
+    threshold: int = 240
+    dpo_rounds: int | None = 4
+    max_warmup_episodes: int = 8
+    pairs_per_step: int = 2
+    balance: bool = True
+    history_episodes: int = 200
+    heldout_episodes: int = 2
+    lead_steps: int = 1
+    distractor_prob: float = 0.3
+    model: str | None = None
+    batch_size: int = 16
+    dpo: DpoSettings = field(default_factory=DpoSettings)
+
+    def __post_init__(self) -> None:
+        for name in ("episodes", "T", "horizon", "threshold", "pairs_per_step", "history_episodes", "batch_size"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise InvalidArgumentError(name, f"must be a positive int, got {v!r}")
+        for name in ("max_warmup_episodes", "heldout_episodes", "lead_steps"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise InvalidArgumentError(name, f"must be an int >= 0, got {v!r}")
+        if self.dpo_rounds is not None and (not isinstance(self.dpo_rounds, int) or self.dpo_rounds < 0):
+            raise InvalidArgumentError("dpo_rounds", f"must be None or an int >= 0, got {self.dpo_rounds!r}")
+        if self.horizon > self.T:
+            raise InvalidArgumentError("horizon", f"must be <= T = {self.T}, got {self.horizon}")
+        if self.scenario_set not in ("factored", "direction"):
+            raise InvalidArgumentError("scenario_set", f"must be 'factored' or 'direction', got {self.scenario_set!r}")
+        if not (0.0 <= self.distractor_prob <= 1.0):
+            raise InvalidArgumentError("distractor_prob", f"must be in [0, 1], got {self.distractor_prob!r}")
+
+    @classmethod
+    def quick(cls, **overrides: Any) -> RobotExperimentConfig:
+        """A tiny configuration for tests and smoke runs (a few episodes, small DPO rounds)."""
+        base = cls(
+            episodes=2,
+            T=60,
+            threshold=16,
+            dpo_rounds=1,
+            max_warmup_episodes=1,
+            history_episodes=100,
+            heldout_episodes=1,
+            dpo=DpoSettings(max_steps=3, batch_size=4),
+        )
+        return replace(base, **overrides)
+
+    def to_json(self) -> dict[str, Any]:
+        """A JSON-able dict (what ``state.json`` compares on ``--resume``)."""
+        d = asdict(self)
+        d["dpo"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in d["dpo"].items()}
+        return d
