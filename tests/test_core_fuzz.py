@@ -139,6 +139,40 @@ def test_fuzz_battery_solve(soc, w_hat, prices) -> None:
     # Whatever the inputs, a returned plan is finite (a failed solve falls back, never NaN).
     for part in (plan.u, plan.soc, plan.grid_serve, plan.spill):
         assert np.all(np.isfinite(part))
+    assert np.isfinite(plan.cost)
+
+
+@given(scalars, arrays(3), arrays(2), arrays(2))
+def test_fuzz_battery_solve_scenarios_any_input(soc, w_scen, weights, prices) -> None:
+    try:
+        plan = BATTERY.solve_scenarios(soc, w_scen, weights, prices)
+    except (im.MpcError, TypeError):
+        return
+    for part in (plan.u, plan.soc, plan.grid_serve, plan.spill, plan.scenario_costs, plan.weights):
+        assert np.all(np.isfinite(part))
+    assert np.isfinite(plan.cost)
+
+
+@given(
+    st.floats(0, 1),
+    hnp.arrays(np.float64, st.tuples(st.integers(1, 6), st.just(4)), elements=floats),
+    st.data(),
+)
+def test_fuzz_battery_solve_scenarios_well_shaped(soc, w_scen, data) -> None:
+    """Right shapes, wild values (huge, tiny, NaN/inf, zero weights): a typed error or a finite
+    plan whose rows start at u0 and whose weights sum to 1."""
+    S = w_scen.shape[0]
+    weights = data.draw(hnp.arrays(np.float64, (S,), elements=st.one_of(floats, st.floats(0, 5))))
+    prices = data.draw(hnp.arrays(np.float64, (4,), elements=st.one_of(floats, st.floats(-1, 2))))
+    try:
+        plan = BATTERY.solve_scenarios(soc, w_scen, weights, prices)
+    except im.MpcError as e:
+        assert isinstance(e, ValueError) and e.argument in ("w_scen", "weights", "prices", "cost")
+        return
+    assert np.isfinite(plan.cost)
+    for part in (plan.u, plan.soc, plan.grid_serve, plan.spill, plan.scenario_costs):
+        assert np.all(np.isfinite(part))
+    assert np.all(plan.u[:, 0] == plan.u0) and abs(plan.weights.sum() - 1) < 1e-12
 
 
 @given(

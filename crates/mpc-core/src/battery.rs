@@ -36,7 +36,7 @@
 //! 0), or `u = 0` without a previous plan, completed to a feasible plan by the model rollout of
 //! [`complete_plan`]. A plan never contains NaN.
 
-use crate::error::{check_finite, MpcError, Result};
+use crate::error::{check_finite, check_result, MpcError, Result};
 use clarabel::algebra::CscMatrix;
 use clarabel::solver::{
     DefaultSettings, DefaultSettingsBuilder, DefaultSolver, IPSolver, SolverStatus, SupportedConeT,
@@ -707,8 +707,8 @@ impl BatteryMpc {
     }
 
     /// Solves the QP at SoC `soc` with predictions `w_hat` (h,) and prices `prices` (h,).
-    /// Input errors are returned; a solver failure is not an error but a fallback plan
-    /// (see [`PlanStatus`]).
+    /// Input errors are returned (and `Overflow` if the objective overflows for finite inputs of
+    /// absurd magnitude); a solver failure is not an error but a fallback plan (see [`PlanStatus`]).
     pub fn solve(&mut self, soc: f64, w_hat: &[f64], prices: &[f64]) -> Result<BatteryPlan> {
         self.check_inputs(soc, w_hat, prices)?;
         let status = self.single.solve(&self.params, soc, w_hat, &[1.0], prices)?;
@@ -737,6 +737,8 @@ impl BatteryMpc {
         };
         plan.solver_status = format!("{status:?}");
         plan.iterations = self.single.iterations();
+        // Finite inputs of absurd magnitude (prices ~1e300) can overflow the objective.
+        check_result("cost", &[plan.cost])?;
         self.previous_u = Some(plan.u.clone());
         Ok(plan)
     }
@@ -761,7 +763,8 @@ impl BatteryMpc {
     /// Two-stage scenario plan (module docs): `w_scen` (S, h) row-major SoC-unit scenarios,
     /// `weights` (S,) ≥ 0 with a positive sum (normalised here), `prices` (h,) per kWh. Returns
     /// the shared `u0`, every scenario's recourse plan and the expected objective. Input errors
-    /// are returned; a solver failure gives the fallback plan (see [`PlanStatus`]).
+    /// (and `Overflow`, as for `solve`) are returned; a solver failure gives the fallback plan
+    /// (see [`PlanStatus`]).
     pub fn solve_scenarios(
         &mut self,
         soc: f64,
@@ -857,6 +860,8 @@ impl BatteryMpc {
             plan.cost += weights[s] * r.cost;
             plan.scenario_costs.push(r.cost);
         }
+        check_result("cost", &plan.scenario_costs)?;
+        check_result("cost", &[plan.cost])?;
         self.previous_u = Some(plan.expected_u());
         Ok(plan)
     }

@@ -320,7 +320,8 @@ impl PyBatteryMpc {
     ///
     /// Raises:
     ///     InvalidParameterError: soc outside [0, 1] or NaN. ShapeError: w_hat or prices not
-    ///     (h,). NonFiniteError: NaN or inf in w_hat or prices.
+    ///     (h,). NonFiniteError: NaN or inf in w_hat or prices. NumericalOverflowError: the
+    ///     objective overflowed (finite inputs of absurd magnitude, e.g. prices ~1e300).
     fn solve(
         &mut self,
         py: Python<'_>,
@@ -359,7 +360,8 @@ impl PyBatteryMpc {
     /// Raises:
     ///     InvalidParameterError: soc outside [0, 1]; a negative weight; weights summing to 0.
     ///     ShapeError: w_scen not (S, h) or S = 0; weights not (S,); prices not (h,).
-    ///     NonFiniteError: NaN or inf in w_scen, weights or prices.
+    ///     NonFiniteError: NaN or inf in w_scen, weights or prices. NumericalOverflowError: the
+    ///     objective overflowed (as for ``solve``).
     fn solve_scenarios(
         &mut self,
         py: Python<'_>,
