@@ -167,7 +167,8 @@ def test_fuzz_battery_solve_scenarios_well_shaped(soc, w_scen, data) -> None:
     try:
         plan = BATTERY.solve_scenarios(soc, w_scen, weights, prices)
     except im.MpcError as e:
-        assert isinstance(e, ValueError) and e.argument in ("w_scen", "weights", "prices", "cost")
+        if not (isinstance(e, ValueError) and e.argument in ("w_scen", "weights", "prices", "cost")):
+            raise AssertionError(f"unexpected {type(e).__name__} naming {e.argument!r}") from e
         return
     assert np.isfinite(plan.cost)
     for part in (plan.u, plan.soc, plan.grid_serve, plan.spill, plan.scenario_costs):
