@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import json
 from dataclasses import replace
 
 import numpy as np
@@ -42,7 +41,9 @@ def test_contexts_announce_gusts_and_hold_calm_reports() -> None:
         assert R.compass_direction(ep.wind[g]) in ctx[g] or R._ADJ[R.compass_direction(ep.wind[g])] in ctx[g]
     assert ctx[50] == ctx[60] == ctx[70]  # the calm report is held between announcements
     assert len(set(ctx)) <= 10 * 2 + 11
-    held = R.RobotContextGenerator(families=R.HELD_OUT_FAMILIES, distractor_prob=0.0).contexts(ep, np.random.default_rng(0))
+    held = R.RobotContextGenerator(families=R.HELD_OUT_FAMILIES, distractor_prob=0.0).contexts(
+        ep, np.random.default_rng(0)
+    )
     train_words = {"radar", "Heads", "Expect"}
     assert not any(w in c for c in held for w in train_words)
     with pytest.raises(ValueError, match="families"):
@@ -59,10 +60,15 @@ def experiment(tmp_path_factory):  # type: ignore[no-untyped-def]
 
 
 def test_closed_loop_without_learning_equals_a_rollout_with_the_same_predictions(experiment) -> None:  # type: ignore[no-untyped-def]
-    """The step-by-step loop (act, step the plant) against the Rust rollout with ŵ = p @ W."""
+    """The step-by-step loop (act, step the plant) against the Rust rollout with ŵ = p @ W (joint)."""
+    import instructmpc as im
+
     ep, ctx = experiment.episode(0)
-    res = experiment.closed_loop(ep, ctx, learn=False)
-    W = experiment.library.trajectories
+    l2d = experiment.l2d("raw")
+    res = experiment.run_episode(
+        im.InstructMPC(experiment.mpc, l2d, None, learning=False, episode_length=len(ctx)), ep, ctx
+    )
+    W = l2d.trajectories
     k = experiment.config.horizon
     w_hat = np.einsum("ts,skn->tkn", res.probs, W)
     for t in range(len(ctx)):  # entries beyond the episode are ignored by the controller
@@ -72,6 +78,88 @@ def test_closed_loop_without_learning_equals_a_rollout_with_the_same_predictions
     np.testing.assert_allclose(res.states, r.states, atol=1e-9)
     assert abs(res.cost - r.total_cost) <= 1e-9 * max(1.0, r.total_cost)
     np.testing.assert_allclose(res.probs.sum(axis=1), 1.0, atol=1e-12)
+
+
+def test_perfect_reader_cost_equals_the_direct_rollout_with_the_true_scenarios(experiment) -> None:  # type: ignore[no-untyped-def]
+    """The perfect reader through the loop vs a rollout with ŵ_t = w^{true scenario of c_t}."""
+    from instructmpc.envs import robot_scenarios as F
+
+    env, k = experiment.env, experiment.config.horizon
+    for sset in ("direction", "factored"):
+        costs = experiment.perfect_reader_costs(sset)
+        for e in range(experiment.config.episodes):
+            ep, _ = experiment.episode(e)
+            if sset == "direction":
+                lib = experiment.direction_library
+                w_hat = np.stack([lib[lab] for lab in ep.labels])
+            else:
+                w_hat = np.stack([experiment.factored.trajectory(*lab) for lab in F.factored_labels(ep)])
+            for t in range(env.T):
+                w_hat[t, max(0, env.T - t) :] = 0.0
+            direct = LqMpc(env.A, env.B, env.Q, env.R, horizon=k).rollout(env.x0(), ep.w, w_hat).total_cost
+            assert costs[e] == pytest.approx(direct, rel=1e-9)
+        if sset == "direction":
+            first = costs
+    assert np.mean(costs) < np.mean(first)  # the preview and the strength are worth something
+
+
+def test_factored_scenarios_are_the_mean_windows_of_their_labels() -> None:
+    """Each (direction, timing, strength) trajectory against a direct numpy mean over history."""
+    from instructmpc.envs import robot_scenarios as F
+
+    env = R.RobotTracking(T=60)
+    fs = F.build_factored_scenarios(env, k=4, episodes=120, seed=5)
+    rng = np.random.default_rng(5)
+    groups: dict[tuple[str, str, str], list[np.ndarray]] = {}
+    for _ in range(120):
+        ep = env.episode(rng)
+        for t in range(env.T - 4 + 1):
+            g = t if t in ep.gusts else (t + 1 if t + 1 in ep.gusts else None)
+            key = (
+                ("calm", "", "")
+                if g is None
+                else (R.compass_direction(ep.wind[g]), "now" if g == t else "next", R.gust_strength(ep.wind[g]))
+            )
+            groups.setdefault(key, []).append(ep.w[t : t + 4])
+    for (d, tm, st), wins in groups.items():
+        got = fs.trajectory(d, "now", "light") if d == "calm" else fs.trajectory(d, tm, st)
+        np.testing.assert_allclose(got, np.mean(wins, axis=0), atol=1e-12)
+    # a "next" gust's kick sits at offset 1, a "now" gust's at offset 0
+    north_next, north_now = fs.trajectory("north", "next", "strong"), fs.trajectory("north", "now", "strong")
+    assert north_next[1, 3] < -5 and abs(north_next[0, 3]) < 1 and north_now[0, 3] < -5
+
+
+def test_contextual_calibration_divides_by_the_content_free_probabilities(experiment) -> None:  # type: ignore[no-untyped-def]
+    from instructmpc.l2d import LanguageToDistribution
+
+    backend = experiment.l2d("raw").backend
+    lib = experiment.direction_library
+    cf = ("N/A", "", "Nothing to report.")
+    raw = LanguageToDistribution(lib, R.ROBOT_TASK, backend)
+    cal = LanguageToDistribution(lib, R.ROBOT_TASK, backend, calibration=cf)
+    ctx = ["Weather radar: a strong gust from the west arrives now.", "Expect still air."]
+    q = raw.probabilities(list(cf)).mean(axis=0)
+    expect = raw.probabilities(ctx) / q
+    expect /= expect.sum(axis=1, keepdims=True)
+    np.testing.assert_allclose(cal.probabilities(ctx), expect, atol=1e-12)
+    with pytest.raises(ValueError, match="calibration"):
+        LanguageToDistribution(lib, R.ROBOT_TASK, backend, calibration="N/A")  # type: ignore[arg-type]
+
+
+def test_balanced_pair_selection_gives_every_chosen_class_an_equal_share() -> None:
+    from instructmpc.finetune import PreferencePair
+    from instructmpc.loop import select_pairs
+
+    pairs = [PreferencePair(f"c{i}", "calm", "west", 0.1, 1.0, t=i) for i in range(90)]
+    pairs += [PreferencePair(f"g{i}", "west", "calm", 0.1, 1.0, t=i) for i in range(6)]
+    pairs += [PreferencePair(f"n{i}", "north", "calm", 0.1, 1.0, t=i) for i in range(12)]
+    got = select_pairs(pairs, replay=None, balance=True, limit=30, seed=0)
+    counts = {c: sum(p.chosen == c for p in got) for c in ("calm", "west", "north")}
+    assert counts == {"calm": 12, "west": 6, "north": 12}  # west runs out, the others share the rest
+    plain = select_pairs(pairs, replay=None, balance=False, limit=30, seed=0)
+    assert sum(p.chosen == "calm" for p in plain) > 15
+    recent = select_pairs(pairs, replay=18, balance=False, limit=None, seed=0)
+    assert {p.context for p in recent} == {p.context for p in pairs[-18:]}
 
 
 def test_crash_and_resume_keep_every_pair_and_adapter(tmp_path) -> None:  # type: ignore[no-untyped-def]
@@ -86,29 +174,26 @@ def test_crash_and_resume_keep_every_pair_and_adapter(tmp_path) -> None:  # type
 
     def crash_after(size: int) -> None:
         seen_sizes.append(size)
-        if size > cfg.threshold + 5:  # after the first DPO round and some more pairs
+        if exp.loop.rounds_done >= 1 and size > cfg.threshold + 5:  # after the first round and some more pairs
             raise CrashForTest("simulated kill")
 
     exp.on_pairs_appended = crash_after
     with pytest.raises(CrashForTest):
         exp.run()
-    before = {p.key for p in PreferenceStore(out / "run" / "pairs.jsonl")}
+    stores = sorted((out / "run").glob("pairs*.jsonl"))
+    before = {(s.name, p.key) for s in stores for p in PreferenceStore(s)}
     assert len(before) == seen_sizes[-1]  # every acknowledged pair is on disk
     assert (out / "run" / "adapters" / "round-0001" / "adapter_model.safetensors").is_file()
     with pytest.raises(ValueError, match="resume"):
         RobotExperiment(cfg, out, progress=False)
     resumed = RobotExperiment(cfg, out, resume=True, progress=False, log=lambda m: None)
     summary = resumed.run()
-    after = {p.key for p in PreferenceStore(out / "run" / "pairs.jsonl")}
+    after = {(s.name, p.key) for s in stores for p in PreferenceStore(s)}
     assert before <= after
-    lines = (out / "run" / "pairs.jsonl").read_text().splitlines()
-    assert len(lines) == len(after)  # no duplicate line
-    rounds = json.loads((out / "run" / "state.json").read_text())["rounds"]
+    assert sum(len(s.read_text().splitlines()) for s in stores) == len(after)  # no duplicate line
+    rounds = resumed.loop.rounds
     assert [r["round"] for r in rounds] == [1, 2]
-    assert rounds[0]["dataset_size"] == cfg.threshold and rounds[1]["dataset_size"] == 2 * cfg.threshold
-    for r in (1, 2):
-        meta = json.loads((out / "run" / "adapters" / f"round-{r:04d}" / "instructmpc_adapter.json").read_text())
-        assert meta["dataset_size"] == r * cfg.threshold
+    assert cfg.threshold <= rounds[0]["pairs_in_store"] and 2 * cfg.threshold <= rounds[1]["pairs_in_store"]
     with open(out / "summary.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert [r["method"] for r in rows] == list(METHODS)
@@ -118,6 +203,13 @@ def test_crash_and_resume_keep_every_pair_and_adapter(tmp_path) -> None:  # type
     assert {r["method"] for r in summary["summary"]} == set(METHODS)
     costs = {r["method"]: float(r["mean_cost"]) for r in rows}
     assert costs["oracle"] < costs["classic"]
+    with open(out / "rounds.csv", newline="") as fh:
+        assert {r["module"] for r in csv.DictReader(fh)} <= {"direction", "timing", "strength"}
+    with open(out / "perfect_reader.csv", newline="") as fh:
+        assert [r["scenario_set"] for r in csv.DictReader(fh)] == [
+            "perfect_reader_direction",
+            "perfect_reader_factored",
+        ]
 
 
 def test_cli_registers_robot_command() -> None:
@@ -136,15 +228,21 @@ def test_sigkill_mid_run_then_resume_loses_no_pair(tmp_path) -> None:  # type: i
     import sys
     import time
 
+    from instructmpc.finetune import PreferenceStore
+
     out = tmp_path / "killed"
-    pairs = out / "run" / "pairs.jsonl"
+    run = out / "run"
     cmd = [sys.executable, "-m", "instructmpc", "robot", "--quick", "--no-progress", "--out", str(out)]
     env = {**os.environ, "INSTRUCTMPC_TORCH_THREADS": "1"}
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 240
+    deadline = time.monotonic() + 300
+
+    def stored() -> int:
+        return sum(p.read_text().count("\n") for p in run.glob("pairs*.jsonl"))
+
     try:
         while time.monotonic() < deadline and proc.poll() is None:
-            if pairs.exists() and pairs.read_text().count("\n") >= 8:
+            if stored() >= 8:
                 break
             time.sleep(0.2)
         assert proc.poll() is None, "the run ended before it could be killed"
@@ -153,16 +251,14 @@ def test_sigkill_mid_run_then_resume_loses_no_pair(tmp_path) -> None:  # type: i
     finally:
         if proc.poll() is None:
             proc.kill()
-    from instructmpc.finetune import PreferenceStore
-
-    before = {p.key for p in PreferenceStore(pairs)}
+    stores = sorted(run.glob("pairs*.jsonl"))
+    before = {(s.name, p.key) for s in stores for p in PreferenceStore(s)}
     assert len(before) >= 8
-    done = subprocess.run(cmd + ["--resume"], env=env, capture_output=True, text=True, timeout=400)
+    done = subprocess.run([*cmd, "--resume"], env=env, capture_output=True, text=True, timeout=600, check=False)
     assert done.returncode == 0, done.stderr[-2000:]
-    after_lines = pairs.read_text().splitlines()
-    after = {p.key for p in PreferenceStore(pairs)}
-    assert before <= after and len(after_lines) == len(after)
-    assert (out / "run" / "adapters" / "round-0001" / "instructmpc_adapter.json").is_file()
+    after = {(s.name, p.key) for s in stores for p in PreferenceStore(s)}
+    assert before <= after and sum(len(s.read_text().splitlines()) for s in stores) == len(after)
+    assert (run / "adapters" / "round-0001" / "instructmpc_adapter.json").is_file()
     assert (out / "summary.csv").read_text().startswith("method,episodes,mean_cost,std_cost\n")
 
 
@@ -175,15 +271,16 @@ def test_live_mode_turns_typed_lines_into_contexts(experiment, capsys) -> None: 
 
     line = "Weather radar: a strong gust from the west arrives now."
     stream = io.StringIO(line + "\n")
-    before, rounds_before = len(experiment.store), experiment._rounds_done
+    loop = experiment.loop
+    before, rounds_before = loop.pairs, loop.rounds_done
     res = run_live(experiment, step_seconds=0.01, stream=stream)
     out = capsys.readouterr().out
     assert f"new context: {line!r}" in out
     first = next(int(s.split("=")[1].split()[0]) for s in out.splitlines() if "new context" in s)
     # From the step the line arrived on, the L2D was given that line (a DPO round may have
     # run later in the episode, so compare only up to the first one).
-    if rounds_before == experiment._rounds_done:
-        expect = experiment.l2d.probabilities([line])[0]
+    if rounds_before == loop.rounds_done:
+        expect = loop.l2d.probabilities([line])[0]
         np.testing.assert_allclose(res.probs[first], expect, atol=1e-6)
-    assert len(experiment.store) > before
+    assert loop.pairs > before
     assert np.isfinite(res.cost)

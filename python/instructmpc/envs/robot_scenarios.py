@@ -86,7 +86,9 @@ class FactoredScenarios:
         return self.joint[self.directions.index(direction), TIMINGS.index(timing), STRENGTHS.index(strength)]
 
 
-def build_factored_scenarios(env: RobotTracking, k: int = 10, episodes: int = 200, seed: int = 12345) -> FactoredScenarios:
+def build_factored_scenarios(
+    env: RobotTracking, k: int = 10, episodes: int = 200, seed: int = 12345
+) -> FactoredScenarios:
     """Estimate the factored scenarios from ``episodes`` simulated historical episodes (the same
     history as :func:`~instructmpc.envs.robot.build_scenario_library` for equal arguments)."""
     rng = np.random.default_rng(seed)

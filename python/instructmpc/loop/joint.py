@@ -112,7 +112,8 @@ class JointL2D:
         if self.explicit is not None:
             if module_trajectories is not None or baseline is not None:
                 raise InvalidArgumentError(
-                    "trajectories", "per-step module trajectories need the additive model (no explicit joint trajectories)"
+                    "trajectories",
+                    "per-step module trajectories need the additive model (no explicit joint trajectories)",
                 )
             return self.explicit.copy()
         trajs = [

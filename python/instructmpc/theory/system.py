@@ -82,7 +82,7 @@ class TheorySystem:
         if not isinstance(features, (int, np.integer)) or isinstance(features, bool) or features < 1:
             raise InvalidParameterError(f"features: must be an integer >= 1, got {features!r}")
         self.mpc = LqMpc(A, B, Q, R, horizon=horizon)
-        self.core = TheoryCore(A, B, Q, R, horizon)
+        self.core = TheoryCore.from_mpc(self.mpc)  # shares the controller: one DARE solve
         self.k = int(horizon)
         self.n = self.mpc.state_dim
         self.model = AffineL2D(self.n, self.k, int(features))

@@ -13,4 +13,12 @@ from .config import RobotExperimentConfig
 from .live import run_live
 from .runner import METHODS, CrashForTest, EpisodeResult, RobotExperiment
 
-__all__ = ["METHODS", "CrashForTest", "EpisodeResult", "RobotExperiment", "RobotExperimentConfig", "register", "run_live"]
+__all__ = [
+    "METHODS",
+    "CrashForTest",
+    "EpisodeResult",
+    "RobotExperiment",
+    "RobotExperimentConfig",
+    "register",
+    "run_live",
+]

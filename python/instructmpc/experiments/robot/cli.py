@@ -44,7 +44,9 @@ def _run(args: argparse.Namespace) -> int:
 
     t0 = time.perf_counter()
     summary = exp.run()
-    print(f"Robot tracking, {cfg.episodes} episodes per method (seed {cfg.seed}); wall {time.perf_counter() - t0:.1f} s")
+    print(
+        f"Robot tracking, {cfg.episodes} episodes per method (seed {cfg.seed}); wall {time.perf_counter() - t0:.1f} s"
+    )
     print(f"{'method':<22}{'episodes':>9}{'mean cost':>12}{'std':>10}")
     for r in summary["summary"]:
         print(f"{r['method']:<22}{r['episodes']:>9}{r['mean_cost']:>12.2f}{r['std_cost']:>10.2f}")
@@ -52,31 +54,53 @@ def _run(args: argparse.Namespace) -> int:
         print(f"{'perfect_reader_' + sset:<22}{len(costs):>9}{sum(costs) / len(costs):>12.2f}")
     for stage, res in exp.state["heldout"].items():
         for fam, r in res.items():
-            print(f"{stage:<22} {fam:<15} p(true)={r['p_true']:.3f} accuracy={r['accuracy']:.3f} "
-                  f"gust steps: p(true)={r['p_true_gust_steps']:.3f} accuracy={r['accuracy_gust_steps']:.3f}")  # fmt: skip
-    print(f"outputs in {out}/ (summary.csv, episodes.csv, heldout.csv, perfect_reader.csv, rounds.csv, trajectories.png)")
+            print(
+                f"{stage:<22} {fam:<15} p(true)={r['p_true']:.3f} accuracy={r['accuracy']:.3f} "
+                f"gust steps: p(true)={r['p_true_gust_steps']:.3f} accuracy={r['accuracy_gust_steps']:.3f}"
+            )
+    print(
+        f"outputs in {out}/ (summary.csv, episodes.csv, heldout.csv, perfect_reader.csv, rounds.csv, trajectories.png)"
+    )
     return 0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     """Adds the ``robot`` subcommand."""
     p = subparsers.add_parser("robot", help="robot-tracking experiment: classic, zero_shot, instructmpc (DPO), oracle")
-    p.add_argument("--out", default=None, help="output directory (default results/robot; results/robot-quick with "
-                   "--quick; results/robot-live with --live)")  # fmt: skip
+    p.add_argument(
+        "--out",
+        default=None,
+        help="output directory (default results/robot; results/robot-quick with "
+        "--quick; results/robot-live with --live)",
+    )
     p.add_argument("--resume", action="store_true", help="continue a killed run in --out")
     p.add_argument("--overwrite", action="store_true", help="discard a previous run in --out and start afresh")
-    p.add_argument("--quick", action="store_true", help="tiny run (2 episodes of 60 steps, 16-pair DPO round) for tests")
-    p.add_argument("--live", action="store_true", help="closed loop on one episode with contexts typed on stdin "
-                   "(its own run directory, default results/robot-live)")  # fmt: skip
+    p.add_argument(
+        "--quick", action="store_true", help="tiny run (2 episodes of 60 steps, 16-pair DPO round) for tests"
+    )
+    p.add_argument(
+        "--live",
+        action="store_true",
+        help="closed loop on one episode with contexts typed on stdin "
+        "(its own run directory, default results/robot-live)",
+    )
     p.add_argument("--step-seconds", type=float, default=0.5, help="live mode: seconds per control step")
     p.add_argument("--episodes", type=int, default=None)
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--threshold", type=int, default=None, help="new pairs per DPO round (default 240)")
     p.add_argument("--dpo-rounds", type=int, default=None, help="maximum DPO rounds (default 4; -1: no limit)")
-    p.add_argument("--scenario-set", choices=("factored", "direction"), default=None,
-                   help="factored: direction x timing x strength (default); direction: the paper's set")  # fmt: skip
+    p.add_argument(
+        "--scenario-set",
+        choices=("factored", "direction"),
+        default=None,
+        help="factored: direction x timing x strength (default); direction: the paper's set",
+    )
     p.add_argument("--no-calibration", action="store_true", help="instructmpc without contextual calibration")
-    p.add_argument("--model", default=None, help="local Hugging Face checkpoint, .gguf, or a served model's URL "
-                   "(http://HOST:PORT/v1); default: the bundled SmolLM2-135M")  # fmt: skip
+    p.add_argument(
+        "--model",
+        default=None,
+        help="local Hugging Face checkpoint, .gguf, or a served model's URL "
+        "(http://HOST:PORT/v1); default: the bundled SmolLM2-135M",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_run)

@@ -8,7 +8,7 @@ from typing import Any
 from ...finetune.dpo import DpoSettings
 from ...l2d.errors import InvalidArgumentError
 
-__all__ = ["RobotExperimentConfig", "CALIBRATION_CONTEXTS"]
+__all__ = ["CALIBRATION_CONTEXTS", "RobotExperimentConfig"]
 
 #: Content-free contexts for contextual calibration (the model's bias with no information).
 CALIBRATION_CONTEXTS: tuple[str, ...] = ("N/A", "", "Nothing to report.")

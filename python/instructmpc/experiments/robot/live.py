@@ -46,7 +46,10 @@ def run_live(exp: RobotExperiment, step_seconds: float, stream: Any = None) -> E
         p = forecast.probabilities
         print(f"t={t:3d} predicted {forecast.top():>22s} (p={p.max():.2f})  error {err:6.3f}{mark}", flush=True)
 
-    print("live: type a context line (e.g. 'Weather radar: a strong gust from the west arrives now.') and press Enter", flush=True)
+    print(
+        "live: type a context line (e.g. 'Weather radar: a strong gust from the west arrives now.') and press Enter",
+        flush=True,
+    )
     loop = exp.loop
     ep, _ = exp.episode(loop.episodes, warmup=True)  # a fresh wind episode each live session
     res = exp.run_episode(loop, ep, feed, on_step=on_step)

@@ -17,7 +17,12 @@ __all__ = ["plot", "write_outputs"]
 
 
 def _csv(rows: list[list[Any]]) -> str:
-    return "\n".join(",".join("" if v is None else (f"{v:.4f}" if isinstance(v, float) else str(v)) for v in r) for r in rows) + "\n"
+    return (
+        "\n".join(
+            ",".join("" if v is None else (f"{v:.4f}" if isinstance(v, float) else str(v)) for v in r) for r in rows
+        )
+        + "\n"
+    )
 
 
 def write_outputs(exp: Any) -> dict[str, Any]:
@@ -27,32 +32,70 @@ def write_outputs(exp: Any) -> dict[str, Any]:
     rows = []
     for m in METHODS:
         c = exp.costs(m)
-        rows.append({"method": m, "episodes": len(c), "mean_cost": float(c.mean()) if len(c) else float("nan"),
-                     "std_cost": float(c.std(ddof=1)) if len(c) > 1 else 0.0})  # fmt: skip
-    table = [["method", "episodes", "mean_cost", "std_cost"]] + [[r["method"], r["episodes"], r["mean_cost"], r["std_cost"]] for r in rows]
+        rows.append(
+            {
+                "method": m,
+                "episodes": len(c),
+                "mean_cost": float(c.mean()) if len(c) else float("nan"),
+                "std_cost": float(c.std(ddof=1)) if len(c) > 1 else 0.0,
+            }
+        )
+    table: list[list[Any]] = [["method", "episodes", "mean_cost", "std_cost"]] + [
+        [r["method"], r["episodes"], r["mean_cost"], r["std_cost"]] for r in rows
+    ]
     atomic_write_text(exp.out / "summary.csv", _csv(table))
-    eps = [["episode", "seed", *METHODS]]
+    eps: list[list[Any]] = [["episode", "seed", *METHODS]]
     for e in range(cfg.episodes):
         eps.append([e, cfg.seed, *[exp.state["episodes"].get(m, {}).get(str(e)) for m in METHODS]])
     atomic_write_text(exp.out / "episodes.csv", _csv(eps))
-    keys = ["contexts", "p_true", "accuracy", "p_true_gust_steps", "accuracy_gust_steps", "direction_accuracy_gust_steps"]
-    held = [["stage", "family_set", *keys]]
+    keys = [
+        "contexts",
+        "p_true",
+        "accuracy",
+        "p_true_gust_steps",
+        "accuracy_gust_steps",
+        "direction_accuracy_gust_steps",
+    ]
+    held: list[list[Any]] = [["stage", "family_set", *keys]]
     for stage, res in exp.state["heldout"].items():
         for fam, r in res.items():
             held.append([stage, fam, *[r.get(k) for k in keys]])
     atomic_write_text(exp.out / "heldout.csv", _csv(held))
-    pr = [["scenario_set", "episodes", "mean_cost", "std_cost"]]
+    pr: list[list[Any]] = [["scenario_set", "episodes", "mean_cost", "std_cost"]]
     for sset, costs in exp.state.get("perfect_reader", {}).items():
         c = np.array(costs)
         pr.append([f"perfect_reader_{sset}", len(c), float(c.mean()), float(c.std(ddof=1)) if len(c) > 1 else 0.0])
     atomic_write_text(exp.out / "perfect_reader.csv", _csv(pr))
     loop = exp._loop
     rounds = loop.rounds if loop is not None else []
-    rr = [["round", "pairs_in_store", "module", "pairs_used", "steps", "seconds", "loss_first", "loss_last", "reward_accuracy_last"]]
+    rr = [
+        [
+            "round",
+            "pairs_in_store",
+            "module",
+            "pairs_used",
+            "steps",
+            "seconds",
+            "loss_first",
+            "loss_last",
+            "reward_accuracy_last",
+        ]
+    ]
     for r in rounds:
         for mod, m in r["metrics"].items():
-            rr.append([r["round"], r["pairs_in_store"], mod, m["pairs_used"], m["steps"], float(m["seconds"]),
-                       float(m["loss_first"]), float(m["loss_last"]), float(m["reward_accuracy_last"])])  # fmt: skip
+            rr.append(
+                [
+                    r["round"],
+                    r["pairs_in_store"],
+                    mod,
+                    m["pairs_used"],
+                    m["steps"],
+                    float(m["seconds"]),
+                    float(m["loss_first"]),
+                    float(m["loss_last"]),
+                    float(m["reward_accuracy_last"]),
+                ]
+            )
     atomic_write_text(exp.out / "rounds.csv", _csv(rr))
     extra = {
         "rounds": rounds,
@@ -86,7 +129,13 @@ def plot(exp: Any) -> Path:
 
     cfg = exp.config
     y = exp.env.path()
-    colors = {"classic": "tab:red", "zero_shot": "tab:orange", "zero_shot_calibrated": "tab:purple", "instructmpc": "tab:blue", "oracle": "tab:green"}
+    colors = {
+        "classic": "tab:red",
+        "zero_shot": "tab:orange",
+        "zero_shot_calibrated": "tab:purple",
+        "instructmpc": "tab:blue",
+        "oracle": "tab:green",
+    }
     fig, axes = plt.subplots(1, 3, figsize=(17, 5.6))
     zoom_pts: list[NDArray[np.float64]] = []
     gust0 = [g for g in exp.env.gust_steps if g < cfg.T]
@@ -113,13 +162,21 @@ def plot(exp: Any) -> Path:
         tt = np.arange(cfg.T + 1)
         axes[2].plot(tt, err.mean(0), color=colors[m], lw=1.3, label=m)
         axes[2].fill_between(tt, err.mean(0) - err.std(0), err.mean(0) + err.std(0), color=colors[m], alpha=0.15)
-    for ax, lo, hi, title in ((axes[0], 0, cfg.T + 1, "average trajectory (band: ±1 std across the path)"), (axes[1], zoom_lo, zoom_hi + 1, f"zoom: steps {zoom_lo}-{zoom_hi} (gusts {', '.join(str(g) for g in gust0[:5])})")):
+    for ax, lo, hi, title in (
+        (axes[0], 0, cfg.T + 1, "average trajectory (band: ±1 std across the path)"),
+        (
+            axes[1],
+            zoom_lo,
+            zoom_hi + 1,
+            f"zoom: steps {zoom_lo}-{zoom_hi} (gusts {', '.join(str(g) for g in gust0[:5])})",
+        ),
+    ):
         ax.plot(y[lo:hi, 0], y[lo:hi, 1], "k--", lw=1, label="target (astroid)")
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_title(title)
         ax.set_xlabel("east")
         ax.set_ylabel("north")
-    pts = np.concatenate(zoom_pts + [y[zoom_lo : zoom_hi + 1]]) if zoom_pts else y
+    pts = np.concatenate([*zoom_pts, y[zoom_lo:zoom_hi + 1]]) if zoom_pts else y
     lo_xy, hi_xy = pts.min(0) - 0.25, pts.max(0) + 0.25
     axes[1].set_xlim(lo_xy[0], hi_xy[0])
     axes[1].set_ylim(lo_xy[1], hi_xy[1])

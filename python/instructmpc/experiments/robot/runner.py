@@ -104,7 +104,7 @@ class RobotExperiment:
             self.state = saved
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.timings: dict[str, float] = dict(self.state.get("timings", {}))
-        hist = dict(k=config.horizon, episodes=config.history_episodes, seed=12345 + config.seed)
+        hist = {"k": config.horizon, "episodes": config.history_episodes, "seed": 12345 + config.seed}
         self.direction_library = R.build_scenario_library(self.env, **hist)  # the paper's set
         self.factored = F.build_factored_scenarios(self.env, **hist)
         self._backend: Any = None
@@ -166,11 +166,15 @@ class RobotExperiment:
         return self._loop
 
     # -- episodes ---------------------------------------------------------------------------
-    def episode(self, e: int, warmup: bool = False, families: Sequence[str] = R.TRAIN_FAMILIES) -> tuple[R.RobotEpisode, list[str]]:
+    def episode(
+        self, e: int, warmup: bool = False, families: Sequence[str] = R.TRAIN_FAMILIES
+    ) -> tuple[R.RobotEpisode, list[str]]:
         """Episode ``e`` (evaluation, or warm-up ``e``) and its scripted contexts."""
         rng = np.random.default_rng([self.config.seed, (100_000 if warmup else 0) + e])
         ep = self.env.episode(rng)
-        gen = R.RobotContextGenerator(families=tuple(families), lead_steps=self.config.lead_steps, distractor_prob=self.config.distractor_prob)
+        gen = R.RobotContextGenerator(
+            families=tuple(families), lead_steps=self.config.lead_steps, distractor_prob=self.config.distractor_prob
+        )
         return ep, gen.contexts(ep, rng)
 
     def model_free(self, method: str, ep: R.RobotEpisode) -> EpisodeResult:
@@ -260,7 +264,9 @@ class RobotExperiment:
         episodes, with the scenario each states."""
         cfg = self.config
         rng = np.random.default_rng(seed)
-        gen = R.RobotContextGenerator(families=tuple(families), lead_steps=cfg.lead_steps, distractor_prob=cfg.distractor_prob)
+        gen = R.RobotContextGenerator(
+            families=tuple(families), lead_steps=cfg.lead_steps, distractor_prob=cfg.distractor_prob
+        )
         ctx, lab = [], []
         for _ in range(cfg.heldout_episodes):
             ep = self.env.episode(rng)
@@ -276,7 +282,7 @@ class RobotExperiment:
     def heldout(self, tag: str, l2d: Any) -> dict[str, Any]:
         """p(true scenario) and accuracy on held-out and training paraphrase families."""
         if tag in self.state["heldout"]:
-            return self.state["heldout"][tag]  # type: ignore[no-any-return]
+            return self.state["heldout"][tag]
         res: dict[str, Any] = {}
         for name, fams, seed in (("heldout", R.HELD_OUT_FAMILIES, 777), ("train_families", R.TRAIN_FAMILIES, 778)):
             ctx, labels = self._eval_set(fams, seed + self.config.seed)
@@ -288,7 +294,9 @@ class RobotExperiment:
             if self.config.scenario_set == "factored":  # calm is one scenario whatever its timing/strength
                 calm_true = np.array([lab[0] == R.CALM for lab in labels])
                 calm_top = top // (len(F.TIMINGS) * len(F.STRENGTHS)) == 0
-                p_true = np.where(calm_true, p.reshape(len(p), len(R.SCENARIO_NAMES), -1)[:, 0].sum(1), p[np.arange(len(p)), idx])
+                p_true = np.where(
+                    calm_true, p.reshape(len(p), len(R.SCENARIO_NAMES), -1)[:, 0].sum(1), p[np.arange(len(p)), idx]
+                )
                 hit = np.where(calm_true, calm_top, top == idx)
                 dir_hit = top // (len(F.TIMINGS) * len(F.STRENGTHS)) == idx // (len(F.TIMINGS) * len(F.STRENGTHS))
             else:
@@ -314,7 +322,9 @@ class RobotExperiment:
         if len(label) == 1:
             return R.SCENARIO_NAMES.index(label[0])
         d, tm, st = label
-        return (R.SCENARIO_NAMES.index(d) * len(F.TIMINGS) + F.TIMINGS.index(tm)) * len(F.STRENGTHS) + F.STRENGTHS.index(st)
+        return (R.SCENARIO_NAMES.index(d) * len(F.TIMINGS) + F.TIMINGS.index(tm)) * len(
+            F.STRENGTHS
+        ) + F.STRENGTHS.index(st)
 
     # -- perfect readers --------------------------------------------------------------------
     def perfect_reader_costs(self, scenario_set: str) -> list[float]:
