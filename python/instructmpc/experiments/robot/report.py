@@ -68,7 +68,7 @@ def write_outputs(exp: Any) -> dict[str, Any]:
     atomic_write_text(exp.out / "perfect_reader.csv", _csv(pr))
     loop = exp._loop
     rounds = loop.rounds if loop is not None else []
-    rr = [
+    rr: list[list[Any]] = [
         [
             "round",
             "pairs_in_store",
