@@ -225,7 +225,7 @@ class LanguageToDistribution:
             hit = self._cache.get((version, c)) if self.cache_size else None
             if hit is not None:
                 self._cache.move_to_end((version, c))
-                out[i] = hit
+                out[i] = self._softmax(hit[None], version)[0]
                 self.stats["cache_hits"] += 1
             else:
                 todo.setdefault(c, []).append(i)
@@ -256,19 +256,38 @@ class LanguageToDistribution:
                     out[todo[c]] = prior
                 return out
             z = lp - lp.max(axis=1, keepdims=True)
-            if self.calibration:
-                z = z - self._content_free_logp(version)
-            p = np.exp(z - z.max(axis=1, keepdims=True))
-            p /= p.sum(axis=1, keepdims=True)
+            p = self._softmax(z, version)
             self.stats["scored"] += len(uniq)
-            for row, c in zip(p, uniq, strict=True):
+            for row, zc, c in zip(p, z, uniq, strict=True):
                 out[todo[c]] = row
-                if self.cache_size:
-                    self._cache[(version, c)] = row
+                if self.cache_size:  # the raw scores: views with another calibration share them
+                    self._cache[(version, c)] = zc
                     if len(self._cache) > self.cache_size:
                         self._cache.popitem(last=False)
             self._last_good = p[-1].copy()
         return out
+
+    def _softmax(self, z: NDArray[np.float64], version: int) -> NDArray[np.float64]:
+        """``(B, S)`` probabilities from raw candidate log-probabilities (calibrated if asked)."""
+        if self.calibration:
+            z = z - self._content_free_logp(version)
+        p = np.exp(z - z.max(axis=1, keepdims=True))
+        return p / p.sum(axis=1, keepdims=True)
+
+    def with_calibration(self, calibration: Sequence[str]) -> LanguageToDistribution:
+        """A view of this L2D with another contextual calibration (``()`` for none): same model,
+        prompt and scenarios, and the same cache of raw scores, so a context scored by one is
+        not scored again by the other."""
+        import copy
+
+        if isinstance(calibration, str) or not all(isinstance(c, str) for c in calibration):
+            raise InvalidArgumentError("calibration", "expected a sequence of content-free context strings")
+        view = copy.copy(self)
+        view.calibration = tuple(calibration)
+        view._cf_logp = None
+        view.stats = {k: 0 for k in self.stats}
+        view._last_good = None
+        return view
 
     def _content_free_logp(self, version: int) -> NDArray[np.float64]:
         """``log p̄(s)``: the model's mean probabilities for the content-free contexts

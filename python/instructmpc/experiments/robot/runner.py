@@ -139,9 +139,20 @@ class RobotExperiment:
         return JointL2D(modules, trajectories=fs.joint)
 
     def l2d(self, name: str) -> Any:
-        """``"raw"`` (the paper's template) or ``"calibrated"``; one model is loaded for both."""
+        """``"raw"`` (the paper's template) or ``"calibrated"``: one model, one cache of raw scores
+        (the calibrated L2D is a view of the raw one, so no context is scored twice)."""
+        from ...loop import JointL2D
+
         if name not in self._l2d:
-            self._l2d[name] = self.make_l2d(calibrated=name == "calibrated")
+            if name == "raw":
+                self._l2d[name] = self.make_l2d(calibrated=False)
+            else:
+                raw = self.l2d("raw")
+                if isinstance(raw, JointL2D) and raw.explicit is not None:
+                    views = {m: mod.with_calibration(CALIBRATION_CONTEXTS) for m, mod in raw.modules.items()}
+                    self._l2d[name] = JointL2D(views, trajectories=raw.explicit.reshape(*raw.shape, raw.k, raw.n))
+                else:
+                    self._l2d[name] = raw.with_calibration(CALIBRATION_CONTEXTS)
         return self._l2d[name]
 
     @property
