@@ -93,63 +93,161 @@ def test_load_model() -> None:
     assert event_profile("training")[15:17].tolist() == [4.0, 4.0] and event_profile("training").sum() == 8.0
 
 
+# --------------------------------------------------------------------------------------------
+# Data, chronological scenarios, controllers (no language model)
+# --------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def runner():
+def exp():
     pytest.importorskip("pvlib")
     pytest.importorskip("pvanalytics")
-    from instructmpc.experiments.energy import EnergyConfig, _Runner
+    from instructmpc.experiments.energy import EnergyConfig, Experiment, build_data
 
-    return _Runner(EnergyConfig(days=30, seed=0))
+    cfg = EnergyConfig(days=30, seed=0)
+    return Experiment(cfg, build_data(cfg))
 
 
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
-@pytest.mark.filterwarnings("ignore:.*dayofyear")
-def test_data_is_the_real_golden_record(runner) -> None:
-    d = runner.data
+def test_data_is_the_real_golden_record(exp) -> None:
+    d = exp.data
     assert d.pv.shape == (1096, 24) and d.dates[0] == "2011-01-01" and d.dates[-1] == "2013-12-31"
-    assert len(set(d.test_days.tolist())) == 30 and not set(d.test_days.tolist()) & set(d.history.tolist())
+    days = d.test_days.tolist()
+    assert len(set(days)) == 30 and days == sorted(days) and days[0] >= exp.config.burn_in_days and days[-1] <= 1094
     assert np.all(d.pv >= 0) and np.all(d.pv[:, :4] == 0)  # no PV at night
     summer, winter = d.pv[170:200].sum(1).mean(), d.pv[0:30].sum(1).mean()
     assert 20 < winter < summer < 80  # kWh/day of 10 kWp in Golden
     assert 0.3 < np.mean([w == "sunny" for w in d.weather]) < 0.7
 
 
-def test_contexts_and_scenarios(runner) -> None:
-    from instructmpc.experiments.contexts_energy import HELD_OUT_FAMILIES, SCENARIO_NAMES
+def test_contexts_use_training_families_only(exp) -> None:
+    from instructmpc.experiments.contexts_energy import HELD_OUT_FAMILIES, TRAIN_FAMILIES, all_texts
 
-    d = runner.data
-    fams = {c.family for c in d.contexts.values()}
-    assert fams & HELD_OUT_FAMILIES and fams - HELD_OUT_FAMILIES
+    d = exp.data
+    assert {c.family for c in d.contexts.values()} <= set(TRAIN_FAMILIES)
     for day, c in d.contexts.items():
         assert c.event == d.events[day] and c.true_weather == d.weather[day] and c.text.endswith(".")
-    traj, prior = runner.lib.for_day(int(d.test_days[0]))
+    held = {t[0] for t in all_texts(sorted(HELD_OUT_FAMILIES))}
+    assert len(held) == 2 * 3 * 4 * 7 and not held & {c.text for c in d.contexts.values()}
+
+
+def test_scenario_shapes_and_physics(exp) -> None:
+    from instructmpc.experiments.contexts_energy import SCENARIO_NAMES
+
+    day = int(exp.data.test_days[5])
+    traj, prior = exp.scenarios.joint_day(day)
     assert traj.shape == (len(SCENARIO_NAMES), 48) and prior.shape == (48,)
-    i_sun, i_over = SCENARIO_NAMES.index("sunny normal"), SCENARIO_NAMES.index("rainy normal")
-    assert traj[i_sun, 10:14].sum() > traj[i_over, 10:14].sum()  # more midday PV when sunny
+    i_sun, i_rain = SCENARIO_NAMES.index("sunny normal"), SCENARIO_NAMES.index("rainy normal")
+    assert traj[i_sun, 10:14].sum() > traj[i_rain, 10:14].sum()  # more midday PV when sunny
     i_tr = SCENARIO_NAMES.index("sunny training")
     assert np.all(traj[i_tr, 15:17] < traj[i_sun, 15:17] - 0.15)  # +4 kWh = 0.2 SoC at 20 kWh
+    # the loop's modules recombine into the joint trajectories: baseline + sum(module - baseline)
+    m = exp.scenarios.module_day(day)
+    joint = (m["weather"][:, None] + m["event"][None] - m["baseline"]).reshape(12, 48)
+    np.testing.assert_allclose(joint, traj, atol=1e-12)
+    st = exp.scenarios.step_trajectories(day, 7)
+    assert st["weather"].shape == (3, 24, 1) and st["event"].shape == (4, 24, 1) and st["baseline"].shape == (24, 1)
+    np.testing.assert_array_equal(st["weather"][:, :, 0], m["weather"][:, 7:31])
 
 
-def test_closed_loop_ordering_and_no_fallbacks(runner) -> None:
+def test_scenarios_of_day_d_use_no_data_of_days_from_d_on(exp) -> None:
+    """Perturb every day >= d (PV, load, weather class, event); day d's scenarios must not move,
+    and an earlier day's perturbation must move them (so the check can fail)."""
+    from instructmpc.experiments.energy import ChronoScenarios
+
+    rng = np.random.default_rng(3)
+    for d in [int(x) for x in exp.data.test_days[[0, 7, 29]]]:
+        ref = ChronoScenarios(exp.data, exp.config)
+        base = {k: v.copy() for k, v in ref.module_day(d).items()}
+        per = exp.data.copy()
+        per.pv[d:] = rng.uniform(0, 9, per.pv[d:].shape)
+        per.load[d:] = rng.uniform(0, 9, per.load[d:].shape)
+        per.weather[d:] = [str(rng.choice(["sunny", "cloudy", "rainy"])) for _ in range(len(per.weather) - d)]
+        per.events[d:] = [str(rng.choice(["normal", "deadline", "training", "event"])) for _ in range(len(per.events) - d)]
+        after = ChronoScenarios(per, exp.config).module_day(d)
+        for k in base:
+            np.testing.assert_array_equal(after[k], base[k])
+        assert ChronoScenarios(per, exp.config).day(d).newest_day == d - 1
+        past = exp.data.copy()
+        past.pv[d - 1] += 5.0
+        past.load[d - 1] += 1.0
+        moved = ChronoScenarios(past, exp.config).module_day(d)
+        assert not np.allclose(moved["baseline"], base["baseline"])
+
+
+def _forecast(W: np.ndarray, p: np.ndarray, t: int):
+    from instructmpc.loop import Forecast
+
+    Wt = W[:, t : t + 24, None]
+    return Forecast(tuple(f"s{i}" for i in range(len(W))), p, Wt, np.einsum("s,skn->kn", p, Wt), t, "")
+
+
+def test_scenario_controller_equals_a_direct_solve_scenarios_call(exp) -> None:
+    from instructmpc.experiments.energy import make_mpc
+
+    day = int(exp.data.test_days[3])
+    W, _ = exp.scenarios.joint_day(day)
+    p = np.random.default_rng(1).dirichlet(np.ones(12))
+    ctrl = exp.controller("scenario")
+    direct = make_mpc(exp.config)
+    prices48 = np.r_[exp.config.tariff.hourly(), exp.config.tariff.hourly()]
+    for t, x in ((0, 0.5), (9, 0.2), (17, 0.9), (23, 0.0)):
+        u = ctrl.act(np.array([x]), _forecast(W, p, t))
+        plan = direct.solve_scenarios(x, W[:, t : t + 24], p, prices48[t : t + 24])
+        assert u.shape == (2,)
+        assert u[0] == pytest.approx(plan.u0, abs=1e-9)
+        assert u[1] == pytest.approx(float(np.asarray(plan.weights) @ np.asarray(plan.grid_serve)[:, 0]), abs=1e-9)
+    ce = exp.controller("ce")
+    u = ce.act(np.array([0.4]), _forecast(W, p, 5))
+    plan = direct.solve(0.4, p @ W[:, 5:29], prices48[5:29])
+    assert u[0] == pytest.approx(plan.u[0], abs=1e-9) and u[1] == pytest.approx(plan.grid_serve[0], abs=1e-9)
+
+
+def test_one_hot_scenario_controller_equals_certainty_equivalent(exp) -> None:
+    """With p = 1 on one scenario the two-stage problem is the single-scenario QP."""
+    i = 4
+    day = int(exp.data.test_days[i])
+    W, _ = exp.scenarios.joint_day(day)
+    p = exp.reference_probabilities("reader_true", i)
+    a = exp.run_fixed(day, exp.controller("ce"), W, p)
+    b = exp.run_fixed(day, exp.controller("scenario"), W, p)
+    assert a.cost == pytest.approx(b.cost, rel=1e-6, abs=1e-6)
+
+
+def test_no_lm_ordering_and_no_fallbacks(exp) -> None:
     """Over 30 days: oracle < classic (w_hat = 0), energy balance holds, no solver fallback."""
-    days = [int(d) for d in runner.data.test_days]
-    cost = {}
-    for m in ("classic", "oracle"):
-        res = [runner.run(d, runner.predictions(m, d)) for d in days]
-        assert sum(r.fallbacks for r in res) == 0
-        assert max(r.max_balance_residual for r in res) < 1e-9
-        cost[m] = sum(r.cost for r in res)
+    res, _ = exp.no_lm(show=False)
+    for m, r in res.items():
+        assert sum(x.fallbacks for x in r) == 0, m
+        assert max(x.max_balance_residual for x in r) < 1e-9
+    cost = {m: sum(x.cost for x in r) for m, r in res.items()}
     assert cost["oracle"] < 0.9 * cost["classic"], cost
 
 
-def test_cli_quick_run_without_lm(tmp_path) -> None:
+# --------------------------------------------------------------------------------------------
+# CLI: outputs, overwrite, stale files
+# --------------------------------------------------------------------------------------------
+def test_cli_no_lm_refuses_overwrite_and_leaves_no_stale_files(tmp_path) -> None:
     pytest.importorskip("pvlib")
     import csv
 
     from instructmpc.cli import main
 
-    assert main(["energy", "--days", "3", "--no-lm", "--quiet", "--out", str(tmp_path)]) == 0
-    rows = list(csv.DictReader(open(tmp_path / "summary.csv")))
+    out = tmp_path / "run"
+    assert main(["energy", "--days", "3", "--no-lm", "--quiet", "--references", "--out", str(out)]) == 0
+    rows = list(csv.DictReader(open(out / "summary.csv")))
     assert [r["method"] for r in rows] == ["classic", "prior", "oracle"]
-    assert set(rows[0]) == {"method", "days", "total_cost", "reduction_pct"} and rows[0]["reduction_pct"] == "0.0"
-    assert (tmp_path / "daily_costs.csv").exists() and (tmp_path / "daily_costs.png").exists()
+    assert list(rows[0]) == ["method", "days", "total_cost", "reduction_pct"] and rows[0]["reduction_pct"] == "0.0"
+    for f in ("daily_costs.csv", "daily_costs.png", "cumulative_savings.png", "run.json", "references.csv"):
+        assert (out / f).exists(), f
+    refs = {r["reference"]: float(r["total_cost"]) for r in csv.DictReader(open(out / "references.csv"))}
+    assert refs["reader_true_ce"] == pytest.approx(refs["reader_true_scenario"], rel=1e-6)
+    # an earlier LM run's files, then a --no-lm run into the same directory
+    (out / "lm_days.jsonl").write_text("{}\n")
+    (out / "loop").mkdir()
+    (out / "probabilities.npz").write_bytes(b"old")
+    assert main(["energy", "--days", "3", "--no-lm", "--quiet", "--out", str(out)]) == 2  # refuses
+    assert (out / "lm_days.jsonl").exists()
+    assert main(["energy", "--days", "3", "--no-lm", "--quiet", "--overwrite", "--out", str(out)]) == 0
+    for f in ("lm_days.jsonl", "loop", "probabilities.npz", "references.csv"):
+        assert not (out / f).exists(), f
+    assert main(["energy", "--days", "4", "--no-lm", "--quiet", "--resume", "--out", str(out)]) == 2  # other config
+    assert not list(out.glob(".*tmp*")) and not list(out.glob("*.tmp*"))  # atomic writes leave no temporaries

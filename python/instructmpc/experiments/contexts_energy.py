@@ -5,8 +5,9 @@ clearness index plus forecast error, so it is sometimes wrong), a sentence about
 event (the paper's examples: a conference deadline with many experiments running, "I will
 fine-tune a 1B model at 3 PM for about two hours", a public event; or an ordinary day), and
 sometimes an irrelevant news item. Every sentence comes in :data:`N_FAMILIES` paraphrase
-families; families in :data:`HELD_OUT_FAMILIES` never enter the DPO preference store, so the
-fine-tuned model is also scored on phrasings it was never trained on.
+families; the experiment's days are written in :data:`TRAIN_FAMILIES` only, and the families in
+:data:`HELD_OUT_FAMILIES` never reach the closed loop, so the fine-tuned model can be scored on
+phrasings it was never trained on (:func:`all_texts`).
 
 Scenarios are ``"<weather> <event>"`` (12): weather in :data:`WEATHER`, event in
 :data:`EVENT_NAMES`. The language model scores the two factors separately (two L2D modules
@@ -15,6 +16,7 @@ sharing one model, every name a single token), and ``p(weather, event) = p(weath
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,8 +30,11 @@ __all__ = [
     "HELD_OUT_FAMILIES",
     "N_FAMILIES",
     "SCENARIO_NAMES",
+    "TRAIN_FAMILIES",
     "WEATHER",
     "DayContext",
+    "all_texts",
+    "compose",
     "make_context",
     "scenario_name",
     "weather_class",
@@ -40,6 +45,8 @@ EVENT_NAMES: tuple[str, ...] = ("normal", "deadline", "training", "event")
 SCENARIO_NAMES: tuple[str, ...] = tuple(f"{w} {e}" for w in WEATHER for e in EVENT_NAMES)
 N_FAMILIES = 5
 HELD_OUT_FAMILIES: frozenset[int] = frozenset({3, 4})
+#: Families the experiment's days are written in; the held-out ones never reach the closed loop.
+TRAIN_FAMILIES: tuple[int, ...] = tuple(f for f in range(N_FAMILIES) if f not in HELD_OUT_FAMILIES)
 #: Clearness-index thresholds (daily GHI / clear-sky GHI): >= 0.8 sunny, >= 0.5 cloudy, else rainy (overcast, rain or snow).
 CLEARNESS_THRESHOLDS = (0.8, 0.5)
 
@@ -152,14 +159,39 @@ class DayContext:
         return self.family in HELD_OUT_FAMILIES
 
 
-def make_context(rng: np.random.Generator, clearness: float, event: str, forecast_error: float = 0.1) -> DayContext:
-    """One day's context: forecast class from ``clearness + N(0, forecast_error)``, an event
-    sentence, and with probability 1/2 a distractor news item at the end, all in one random
-    family. (There are 3 x 4 x 5 x 7 = 420 distinct texts, so days share texts and the L2D cache
-    saves language-model calls.)"""
-    family = int(rng.integers(N_FAMILIES))
-    forecast = weather_class(float(clearness + rng.normal(0.0, forecast_error)))
+def compose(forecast: str, event: str, family: int, news: int | None) -> str:
+    """The context text of a forecast class, an event, a paraphrase family and an optional news
+    item (index into the news list, ``None``: no news)."""
     parts = [_WEATHER_TEXT[forecast][family], _EVENT_TEXT[event][family]]
-    if rng.uniform() < 0.5:
-        parts.append(_NEWS[int(rng.integers(len(_NEWS)))])
-    return DayContext(". ".join(parts) + ".", family, forecast, weather_class(float(clearness)), event)
+    if news is not None:
+        parts.append(_NEWS[news])
+    return ". ".join(parts) + "."
+
+
+def all_texts(families: Sequence[int]) -> list[tuple[str, str, str, int]]:
+    """Every context text of ``families``: ``(text, forecast class, event, family)``, in a fixed
+    order (for scoring a model on phrasings it was or was not trained on)."""
+    return [
+        (compose(w, e, f, n), w, e, f)
+        for f in families
+        for w in WEATHER
+        for e in EVENT_NAMES
+        for n in (None, *range(len(_NEWS)))
+    ]
+
+
+def make_context(
+    rng: np.random.Generator,
+    clearness: float,
+    event: str,
+    forecast_error: float = 0.1,
+    families: Sequence[int] = TRAIN_FAMILIES,
+) -> DayContext:
+    """One day's context: forecast class from ``clearness + N(0, forecast_error)``, an event
+    sentence, and with probability 1/2 a distractor news item at the end, all in one family drawn
+    from ``families``. (With the 3 training families there are 3 x 4 x 3 x 7 = 252 distinct texts,
+    so days share texts and the L2D cache saves language-model calls.)"""
+    family = int(families[int(rng.integers(len(families)))])
+    forecast = weather_class(float(clearness + rng.normal(0.0, forecast_error)))
+    news = int(rng.integers(len(_NEWS))) if rng.uniform() < 0.5 else None
+    return DayContext(compose(forecast, event, family, news), family, forecast, weather_class(float(clearness)), event)
