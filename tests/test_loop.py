@@ -303,6 +303,7 @@ def test_background_round_keeps_act_answering_and_swaps_the_adapter(tmp_path, mp
         if loop.rounds_done == 1:
             break
     loop.close()
+    assert not loop.training_in_progress  # close() waited and started no new round
     assert acts_while_training >= 3, "act() must keep answering while the round trains"
     assert loop.rounds_done == 1 and loop.stats["adapter_swaps"] == 1
     after = l2d.probabilities([probe])[0]

@@ -23,7 +23,16 @@ from ..l2d.errors import InvalidArgumentError, ModelLoadError
 from ..l2d.hf import _layer_kv
 from .pairs import PreferencePair
 
-__all__ = ["DpoSettings", "DpoMetrics", "attach_lora", "dpo_round", "save_adapter", "load_adapter", "latest_adapter"]
+__all__ = [
+    "DpoMetrics",
+    "DpoSettings",
+    "attach_lora",
+    "dpo_round",
+    "dpo_round_modules",
+    "latest_adapter",
+    "load_adapter",
+    "save_adapter",
+]
 
 ADAPTER_META = "instructmpc_adapter.json"
 
@@ -225,117 +234,156 @@ def dpo_round(
 def _dpo_round_shared(
     l2d: Any, pairs: Sequence[PreferencePair], settings: DpoSettings, round_index: int, pairs_in_store: int | None
 ) -> DpoMetrics:
-    """DPO with single-token completions; see :class:`DpoSettings` ``engine``.
+    """DPO with single-token completions for one module; see :func:`dpo_round_modules`."""
+    return dpo_round_modules([(l2d, pairs)], settings, round_index=round_index, pairs_in_store=[pairs_in_store])[0]
+
+
+def dpo_round_modules(
+    parts: Sequence[tuple[Any, Sequence[PreferencePair]]],
+    settings: DpoSettings = DpoSettings(),
+    *,
+    round_index: int = 1,
+    pairs_in_store: Sequence[int | None] | None = None,
+) -> list[DpoMetrics]:
+    """One DPO round over several L2D modules that share one model and one LoRA adapter.
+
+    ``parts`` is ``[(module, pairs), ...]``; every module's candidates must be single tokens (the
+    ``prompt_shared`` engine of :class:`DpoSettings`). The optimizer steps go round-robin over
+    the modules (``settings.max_steps`` steps per module, one AdamW state), so no module's
+    training comes last and overwrites the others' (training them one after the other on the
+    shared adapter does: the later module's prompts pull the weights its way).
 
     Loss per pair: ``-log σ(β [(log π(w|x) - log π_ref(w|x)) - (log π(l|x) - log π_ref(l|x))])``,
     the reference being the policy at the start of the round. Token ids are exactly those the
     scorer uses (prefix and suffix encoded separately), so training and scoring agree.
+
+    Returns one :class:`DpoMetrics` per part, in order.
     """
     import torch
 
-    backend = l2d.backend
+    if not parts:
+        raise InvalidArgumentError("parts", "a DPO round needs at least one (module, pairs) part")
+    backend = parts[0][0].backend
+    if any(m.backend is not backend for m, _ in parts):
+        raise InvalidArgumentError("parts", "all modules of one round must share one backend")
+    if any(len(ps) == 0 for _, ps in parts):
+        raise InvalidArgumentError("parts", "every part needs at least one preference pair")
     model = attach_lora(backend, settings)
     torch.manual_seed(settings.seed + round_index)
     rng = np.random.default_rng(settings.seed + round_index)
-    idx = rng.permutation(len(pairs))
-    if settings.max_pairs is not None:
-        idx = idx[: settings.max_pairs]
-    used = [pairs[i] for i in idx]
-    contexts = list(dict.fromkeys(p.context for p in used))
-    cpos = {c: i for i, c in enumerate(contexts)}
-    cand = {n: backend.encode(l2d.candidate(n))[0] for n in l2d.names}
-    by_ctx: list[list[tuple[int, int]]] = [[] for _ in contexts]
-    for p in used:
-        by_ctx[cpos[p.context]].append((cand[p.chosen], cand[p.rejected]))
-    prefix_ids = backend.encode(l2d.prefix)
-    suffix_ids = [backend.encode(l2d.suffix(c))[-backend.max_suffix_tokens :] for c in contexts]
-    n_pre = len(prefix_ids)
     cache_kw = getattr(backend, "_cache_kw", "past_key_values")
 
-    def last_logprobs(rows: list[int]) -> Any:
-        """(len(rows), V) log-softmax at the end of prompts ``rows`` (differentiable)."""
-        from transformers import DynamicCache
+    class _Task:
+        """One module's prompts, pairs and reference log-probs."""
 
-        seqs = [suffix_ids[r] for r in rows]
-        b, width = len(seqs), max(len(s) for s in seqs)
-        kwargs: dict[str, Any] = {"logits_to_keep": 1}
-        if n_pre:
-            pre = model(input_ids=torch.tensor([prefix_ids]), use_cache=True)
-            pkv = getattr(pre, "cache", None) or pre.past_key_values
-            cache = DynamicCache()
-            for li, (k, v) in enumerate(_layer_kv(pkv)):
-                cache.update(k.expand(b, -1, -1, -1), v.expand(b, -1, -1, -1), li)
-            kwargs[cache_kw] = cache
-            kwargs["use_cache"] = True
-        ids = torch.full((b, width), backend._pad_id, dtype=torch.long)
-        mask = torch.zeros((b, n_pre + width), dtype=torch.long)
-        mask[:, :n_pre] = 1
-        pos = torch.zeros((b, width), dtype=torch.long)
-        for i, sq in enumerate(seqs):
-            pad = width - len(sq)
-            ids[i, pad:] = torch.tensor(sq, dtype=torch.long)
-            mask[i, n_pre + pad :] = 1
-            pos[i, pad:] = torch.arange(len(sq)) + n_pre
-        out = model(input_ids=ids, attention_mask=mask, position_ids=pos, **kwargs)
-        return torch.log_softmax(out.logits[:, -1].float(), dim=-1)
+        def __init__(self, l2d: Any, pairs: Sequence[PreferencePair]) -> None:
+            idx = rng.permutation(len(pairs))
+            if settings.max_pairs is not None:
+                idx = idx[: settings.max_pairs]
+            self.used = [pairs[i] for i in idx]
+            self.contexts = list(dict.fromkeys(p.context for p in self.used))
+            cpos = {c: i for i, c in enumerate(self.contexts)}
+            cand = {n: backend.encode(l2d.candidate(n))[0] for n in l2d.names}
+            self.by_ctx: list[list[tuple[int, int]]] = [[] for _ in self.contexts]
+            for p in self.used:
+                self.by_ctx[cpos[p.context]].append((cand[p.chosen], cand[p.rejected]))
+            self.prefix_ids = backend.encode(l2d.prefix)
+            enc = getattr(backend, "encode_suffix", None)
+            self.suffix_ids = [
+                enc(l2d.suffix(c)) if enc else backend.encode(l2d.suffix(c))[-backend.max_suffix_tokens :]
+                for c in self.contexts
+            ]
+            self.order: list[int] = []
+            self.losses: list[float] = []
+            self.accs: list[float] = []
+            self.ref: Any = None
 
-    def pair_terms(rows: list[int], lp: Any) -> tuple[Any, Any, Any]:
-        r_idx, w_tok, l_tok = [], [], []
-        for j, r in enumerate(rows):
-            for w, l_ in by_ctx[r]:
-                r_idx.append(j)
-                w_tok.append(w)
-                l_tok.append(l_)
-        ri = torch.tensor(r_idx)
-        return ri, lp[ri, torch.tensor(w_tok)], lp[ri, torch.tensor(l_tok)]
+        def last_logprobs(self, rows: list[int]) -> Any:
+            """(len(rows), V) log-softmax at the end of prompts ``rows`` (differentiable)."""
+            from transformers import DynamicCache
 
+            seqs = [self.suffix_ids[r] for r in rows]
+            n_pre = len(self.prefix_ids)
+            b, width = len(seqs), max(len(s) for s in seqs)
+            kwargs: dict[str, Any] = {"logits_to_keep": 1}
+            if n_pre:
+                pre = model(input_ids=torch.tensor([self.prefix_ids]), use_cache=True)
+                pkv = getattr(pre, "cache", None) or pre.past_key_values
+                cache = DynamicCache()
+                for li, (k, v) in enumerate(_layer_kv(pkv)):
+                    cache.update(k.expand(b, -1, -1, -1), v.expand(b, -1, -1, -1), li)
+                kwargs[cache_kw] = cache
+                kwargs["use_cache"] = True
+            ids = torch.full((b, width), backend._pad_id, dtype=torch.long)
+            mask = torch.zeros((b, n_pre + width), dtype=torch.long)
+            mask[:, :n_pre] = 1
+            pos = torch.zeros((b, width), dtype=torch.long)
+            for i, sq in enumerate(seqs):
+                pad = width - len(sq)
+                ids[i, pad:] = torch.tensor(sq, dtype=torch.long)
+                mask[i, n_pre + pad :] = 1
+                pos[i, pad:] = torch.arange(len(sq)) + n_pre
+            out = model(input_ids=ids, attention_mask=mask, position_ids=pos, **kwargs)
+            return torch.log_softmax(out.logits[:, -1].float(), dim=-1)
+
+        def pair_terms(self, rows: list[int], lp: Any) -> tuple[Any, Any]:
+            r_idx, w_tok, l_tok = [], [], []
+            for j, r in enumerate(rows):
+                for w, l_ in self.by_ctx[r]:
+                    r_idx.append(j)
+                    w_tok.append(w)
+                    l_tok.append(l_)
+            ri = torch.tensor(r_idx)
+            return lp[ri, torch.tensor(w_tok)], lp[ri, torch.tensor(l_tok)]
+
+    tasks = [_Task(m, ps) for m, ps in parts]
     t0 = time.perf_counter()
-    # reference log-probs: the policy at the start of the round, no grad
     model.eval()
-    with torch.no_grad():
-        chunks = []
-        for start in range(0, len(contexts), 16):
-            rows = list(range(start, min(start + 16, len(contexts))))
-            chunks.append(last_logprobs(rows))
-        ref = torch.cat(chunks)
+    with torch.no_grad():  # reference log-probs: the policy at the start of the round
+        for task in tasks:
+            chunks = []
+            for start in range(0, len(task.contexts), 16):
+                chunks.append(task.last_logprobs(list(range(start, min(start + 16, len(task.contexts))))))
+            task.ref = torch.cat(chunks)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=settings.learning_rate, weight_decay=0.0)
     model.train()
-    losses: list[float] = []
-    accs: list[float] = []
-    order: list[int] = []
-    steps = 0
-    while steps < settings.max_steps:
-        if not order:
-            order = list(rng.permutation(len(contexts)))
-        rows = [int(order.pop()) for _ in range(min(settings.batch_size, len(order)))]
-        lp = last_logprobs(rows)
-        _, lw, ll = pair_terms(rows, lp)
-        _, rw_lp, rl_lp = pair_terms(rows, ref[torch.tensor(rows)])
+    for step in range(settings.max_steps * len(tasks)):
+        task = tasks[step % len(tasks)]
+        if not task.order:
+            task.order = list(rng.permutation(len(task.contexts)))
+        rows = [int(task.order.pop()) for _ in range(min(settings.batch_size, len(task.order)))]
+        lw, ll = task.pair_terms(rows, task.last_logprobs(rows))
+        rw_lp, rl_lp = task.pair_terms(rows, task.ref[torch.tensor(rows)])
         margin = settings.beta * ((lw - rw_lp) - (ll - rl_lp))
         loss = -torch.nn.functional.logsigmoid(margin).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        losses.append(float(loss.detach()))
-        accs.append(float((margin.detach() > 0).float().mean()))
-        steps += 1
+        task.losses.append(float(loss.detach()))
+        task.accs.append(float((margin.detach() > 0).float().mean()))
     model.eval()
     seconds = time.perf_counter() - t0
     backend.invalidate()
-    if hasattr(l2d, "clear_cache"):
-        l2d.clear_cache()
-    return DpoMetrics(
-        round=round_index,
-        pairs_in_store=len(pairs) if pairs_in_store is None else pairs_in_store,
-        pairs_used=len(used),
-        steps=steps,
-        seconds=seconds,
-        loss_first=losses[0],
-        loss_last=float(np.mean(losses[-3:])),
-        reward_accuracy_last=float(np.mean(accs[-3:])),
-        settings={k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(settings).items()},
-    )
+    for m, _ in parts:
+        if hasattr(m, "clear_cache"):
+            m.clear_cache()
+    stored = list(pairs_in_store) if pairs_in_store is not None else [None] * len(parts)
+    conf = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(settings).items()}
+    return [
+        DpoMetrics(
+            round=round_index,
+            pairs_in_store=len(ps) if n is None else n,
+            pairs_used=len(task.used),
+            steps=len(task.losses),
+            seconds=seconds / len(tasks),
+            loss_first=task.losses[0],
+            loss_last=float(np.mean(task.losses[-3:])),
+            reward_accuracy_last=float(np.mean(task.accs[-3:])),
+            settings=conf,
+        )
+        for (_, ps), task, n in zip(parts, tasks, stored, strict=True)
+    ]
 
 
 def save_adapter(backend: Any, directory: str | os.PathLike[str], metadata: dict[str, Any]) -> Path:

@@ -352,10 +352,11 @@ class InstructMPC:
         return added
 
     def close(self, wait: bool = True) -> None:
-        """Wait for a background round to finish (``wait``) and load its adapter."""
+        """Wait for a background round to finish (``wait``) and load its adapter; no new round
+        starts, so when this returns no worker is running (with ``wait``)."""
         if wait:
             self._trainer.join()
-            self._poll_background()
+            self._poll_background(start_next=False)
 
     def __enter__(self) -> InstructMPC:
         return self
@@ -483,13 +484,14 @@ class InstructMPC:
             m.clear_cache()
         self._failed_at = None
 
-    def _poll_background(self) -> None:
+    def _poll_background(self, start_next: bool = True) -> None:
         res, err = self._trainer.poll()
         if err is not None:
             self._round_failed(err)
         elif res is not None:
             self._round_done(res, swap=True)
-            self._maybe_train()
+            if start_next:  # pairs that arrived during the round may already make the next one due
+                self._maybe_train()
 
     def _restore_adapter(self) -> None:
         """On reopening a run directory: load the newest complete adapter."""

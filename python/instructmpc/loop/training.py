@@ -88,11 +88,11 @@ def run_round(
 ) -> RoundResult:
     """Train every module that has pairs (in place, on the modules' shared backend), then save
     the adapter to ``adapter_dir`` (if given). Returns the round's result."""
-    from ..finetune.dpo import dpo_round, save_adapter
+    from ..finetune.dpo import dpo_round, dpo_round_modules, save_adapter
 
     t0 = time.perf_counter()
     metrics: dict[str, Any] = {}
-    backend = None
+    parts = []
     for name, module in modules.items():
         chosen = select_pairs(
             stores[name].pairs(),
@@ -101,11 +101,21 @@ def run_round(
             limit=settings.max_pairs,
             seed=settings.seed + round_index,
         )
-        if not chosen:
-            continue
-        m = dpo_round(module, chosen, settings, round_index=round_index, pairs_in_store=len(stores[name]))
-        metrics[name or "l2d"] = asdict(m)
-        backend = module.backend
+        if chosen:
+            parts.append((name, module, chosen))
+    backend = parts[0][1].backend if parts else None
+    single = all(len(m.backend.encode(c)) == 1 for _, m, _ in parts for c in m.candidates) if parts else False
+    if len(parts) > 1 and settings.engine == "prompt_shared" and single:
+        # one round over all modules, steps interleaved: no module's training comes last
+        res = dpo_round_modules(
+            [(m, ps) for _, m, ps in parts], settings, round_index=round_index,
+            pairs_in_store=[len(stores[name]) for name, _, _ in parts],
+        )  # fmt: skip
+        metrics = {name: asdict(r) for (name, _, _), r in zip(parts, res, strict=True)}
+    else:
+        for name, module, chosen in parts:
+            m = dpo_round(module, chosen, settings, round_index=round_index, pairs_in_store=len(stores[name]))
+            metrics[name or "l2d"] = asdict(m)
     seconds = time.perf_counter() - t0
     path = None
     if adapter_dir is not None and backend is not None:
