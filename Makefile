@@ -28,15 +28,18 @@ $(STAMP): pyproject.toml constraints.txt
 # llama-cpp-python[server] (the `server` extra) for the served-model tests: it compiles llama.cpp
 # from PyPI's sdist (~10-20 min on 2 cores), so the wheel is built once per machine into
 # $(SERVER_WHEELS) and installed from there into each venv (--prefer-binary keeps pip from
-# building a newer sdist instead); the stamp makes it once per venv.
+# building a newer sdist instead); the stamp makes it once per venv. It is built for AVX2 without
+# -march=native: ggml's AMX kernels, which -march=native enables on this machine's CPU, segfault
+# in the first matrix product here; the multimodal library (LLAVA_BUILD) is not needed.
 SERVER_STAMP := $(VENV)/.instructmpc-server
 SERVER_WHEELS ?= $(HOME)/.cache/instructmpc/wheels
+SERVER_CMAKE_ARGS := -DGGML_NATIVE=OFF -DGGML_AVX=ON -DGGML_AVX2=ON -DGGML_FMA=ON -DGGML_F16C=ON -DGGML_BMI2=ON -DLLAVA_BUILD=OFF
 
 server: $(SERVER_STAMP)
 
 $(SERVER_STAMP): $(STAMP)
 	@mkdir -p $(SERVER_WHEELS)
-	ls $(SERVER_WHEELS)/llama_cpp_python-*.whl >/dev/null 2>&1 || CMAKE_BUILD_PARALLEL_LEVEL=2 $(PIP) wheel -q --no-deps -c constraints.txt -w $(SERVER_WHEELS) "llama-cpp-python>=0.3.16,<0.4"
+	ls $(SERVER_WHEELS)/llama_cpp_python-*.whl >/dev/null 2>&1 || CMAKE_BUILD_PARALLEL_LEVEL=2 CMAKE_ARGS="$(SERVER_CMAKE_ARGS)" $(PIP) wheel -q --no-deps -c constraints.txt -w $(SERVER_WHEELS) "llama-cpp-python>=0.3.16,<0.4"
 	$(PIP) install -q -c constraints.txt --prefer-binary --find-links $(SERVER_WHEELS) $$(python3 scripts/extra_requirements.py server)
 	@touch $(SERVER_STAMP)
 

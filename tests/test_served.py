@@ -226,6 +226,19 @@ def server() -> Iterator[Any]:
 
 
 @pytest.fixture(scope="module")
+def server_f32() -> Iterator[Any]:
+    """The bundled model dequantized to float32: the local backend's exact weights."""
+    from instructmpc.serve_model import LlamaServerProcess, ServeSettings
+
+    proc = LlamaServerProcess(ServeSettings(port=0, threads=2, dequantize=True), ready_timeout=180)
+    proc.start()
+    try:
+        yield proc
+    finally:
+        proc.stop()
+
+
+@pytest.fixture(scope="module")
 def local_l2d() -> LanguageToDistribution:
     return LanguageToDistribution(_library(), ROBOT_TASK, examples=few_shot_examples())
 
@@ -252,17 +265,19 @@ def test_served_probabilities_match_the_local_model(server, local_l2d) -> None: 
 
 
 @needs_llama
-def test_log_probs_are_the_full_vocabulary_ones(server, local_l2d) -> None:  # type: ignore[no-untyped-def]
-    """Raw candidate log-probs (not only their softmax) match the local model: the server's
-    numbers are normalised over the whole vocabulary, as the local backend's are."""
-    contexts = robot_contexts(6, seed=2)
-    served = ServedBackend(server.url)
-    lp_srv = served.score(local_l2d.prefix, [local_l2d.suffix(c) for c in contexts], local_l2d.candidates)
-    lp_loc = local_l2d.logits(contexts)
+def test_dequantized_server_matches_the_local_model_closely(server_f32, local_l2d) -> None:  # type: ignore[no-untyped-def]
+    """With the same (float32) weights on both sides, the served path (prompt text, server-side
+    tokenization, top-N parsing, softmax) reproduces the local scores to float rounding; the raw
+    log-probs match too, so the server's are normalised over the whole vocabulary."""
+    contexts = robot_contexts(20, seed=7)
+    served = LanguageToDistribution(_library(), ROBOT_TASK, model=server_f32.url, examples=few_shot_examples())
+    p_srv, p_loc = served.probabilities(contexts), local_l2d.probabilities(contexts)
+    diff = np.abs(p_srv - p_loc).max()
+    print(f"float32 served vs local: max |dp| = {diff:.5f} on {len(contexts)} contexts")
+    assert diff < 5e-3
+    lp_srv, lp_loc = served.logits(contexts[:6]), local_l2d.logits(contexts[:6])
     assert np.all(lp_srv <= 0)
-    top = lp_loc.argmax(1)
-    rows = np.arange(len(contexts))
-    np.testing.assert_allclose(lp_srv[rows, top], lp_loc[rows, top], atol=0.15)
+    np.testing.assert_allclose(lp_srv, lp_loc, atol=0.02)  # llama.cpp keeps its KV cache in float16
 
 
 @needs_llama
@@ -326,7 +341,8 @@ def test_killed_server_gives_typed_errors_not_a_prior(local_l2d) -> None:  # typ
 @needs_llama
 def test_dpo_adapter_reaches_the_server(tmp_path, local_l2d) -> None:  # type: ignore[no-untyped-def]
     """A LoRA trained by DPO (locally), converted to GGUF and loaded by a restarted server,
-    gives the tuned model's probabilities."""
+    gives the tuned model's probabilities (float32 server, so that quantization error does not
+    hide a conversion error)."""
     from instructmpc.finetune import DpoSettings, PreferencePair, dpo_round, save_adapter
     from instructmpc.l2d.hf import HFCausalLMBackend
     from instructmpc.serve_model import LlamaServerProcess, ServeSettings
@@ -334,15 +350,16 @@ def test_dpo_adapter_reaches_the_server(tmp_path, local_l2d) -> None:  # type: i
     tuned = LanguageToDistribution(_library(), ROBOT_TASK, model=HFCausalLMBackend(None), examples=few_shot_examples())
     train = robot_contexts(12, seed=5)
     pairs = [PreferencePair(c, "north", r, 0.0, 1.0, t=i) for i, c in enumerate(train) for r in ("calm", "south")]
-    dpo_round(tuned, pairs, DpoSettings(max_steps=6, batch_size=6, learning_rate=3e-3, seed=0))
+    dpo_round(tuned, pairs, DpoSettings(max_steps=3, batch_size=6, learning_rate=5e-4, seed=0))
     adapter = save_adapter(tuned.backend, tmp_path / "round-0001", {"round": 1})
 
     test = robot_contexts(20, seed=6)
     p_tuned = tuned.probabilities(test)
     p_base = local_l2d.probabilities(test)
     assert np.abs(p_tuned - p_base).max() > 0.2  # the adapter matters, so agreement below means something
+    assert p_tuned.max(1).min() < 0.99  # and it does not saturate every row
 
-    with LlamaServerProcess(ServeSettings(port=0, threads=2)) as proc:
+    with LlamaServerProcess(ServeSettings(port=0, threads=2, dequantize=True)) as proc:
         backend = ServedBackend(proc.url, process=proc)
         served = LanguageToDistribution(_library(), ROBOT_TASK, model=backend, examples=few_shot_examples())
         p_before = served.probabilities(test)
@@ -351,11 +368,14 @@ def test_dpo_adapter_reaches_the_server(tmp_path, local_l2d) -> None:  # type: i
         assert backend.version != v0 and name in backend.identifier
         assert proc.settings.lora_path is not None and proc.settings.lora_path.endswith(".gguf")
         p_after = served.probabilities(test)  # new version: not answered from the cache
-    assert np.abs(p_before - p_base).max() < 0.05
+        lp_after = served.logits(test)
+    assert np.abs(p_before - p_base).max() < 5e-3
     diff = np.abs(p_after - p_tuned).max()
-    print(f"served+LoRA vs local tuned: max |dp| = {diff:.4f}")
-    assert diff < 0.05
-    assert np.mean(p_after.argmax(1) == p_tuned.argmax(1)) >= 0.9
+    # log-probs of every candidate, also the unlikely ones a saturated softmax would hide
+    lp_diff = np.abs(lp_after - tuned.logits(test)).max()
+    print(f"float32 served + GGUF LoRA vs local tuned (peft): max |dp| = {diff:.5f}, max |dlogp| = {lp_diff:.4f}")
+    assert diff < 5e-3
+    assert lp_diff < 0.02  # a wrong q/k row permutation or LoRA scale would show far above this
 
 
 @needs_llama

@@ -28,7 +28,7 @@ from typing import IO, Any
 
 from .l2d.errors import InvalidArgumentError
 
-__all__ = ["LlamaServerProcess", "ServeSettings", "free_port", "register", "server_command"]
+__all__ = ["LlamaServerProcess", "ServeSettings", "dequantized_gguf", "free_port", "register", "server_command"]
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -46,7 +46,7 @@ class ServeSettings:
         model: GGUF model file; ``None`` is the bundled SmolLM2-135M-Instruct.
         host: address to listen on (loopback by default: the server has no authentication
             unless ``api_key`` is set).
-        port: TCP port.
+        port: TCP port; 0 lets :class:`LlamaServerProcess` pick a free one.
         threads: llama.cpp threads for generation and prompt processing; ``None`` leaves the
             server's default (half the cores).
         n_ctx: context window, tokens.
@@ -54,6 +54,8 @@ class ServeSettings:
             then), or ``None``.
         api_key: bearer token the server requires, or ``None``.
         verbose: let the server print its per-request timings.
+        dequantize: serve a float32 copy of the model (:func:`dequantized_gguf`): the local
+            backend's exact weights, at about 4x the memory of a 4-bit model.
     """
 
     model: str | None = None
@@ -64,10 +66,11 @@ class ServeSettings:
     lora_path: str | None = None
     api_key: str | None = None
     verbose: bool = False
+    dequantize: bool = False
 
     def __post_init__(self) -> None:
-        if not isinstance(self.port, int) or not 0 < self.port < 65536:
-            raise InvalidArgumentError("port", f"must be an int in 1..65535, got {self.port!r}")
+        if not isinstance(self.port, int) or not 0 <= self.port < 65536:
+            raise InvalidArgumentError("port", f"must be an int in 0..65535 (0: a free one), got {self.port!r}")
         if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):
             raise InvalidArgumentError("threads", f"must be None or an int >= 1, got {self.threads!r}")
         if not isinstance(self.n_ctx, int) or self.n_ctx < 64:
@@ -80,24 +83,85 @@ class ServeSettings:
         return f"http://{host}:{self.port}/v1"
 
 
-def _model_path(model: str | None) -> str:
+def _model_path(model: str | None, dequantize: bool = False) -> str:
     if model is None:
         from .l2d.hf import bundled_gguf_path
 
-        return str(bundled_gguf_path())
-    path = Path(model).expanduser()
-    if path.suffix != ".gguf" or not path.is_file():
-        from .l2d.errors import ModelLoadError
+        path = bundled_gguf_path()
+    else:
+        path = Path(model).expanduser()
+        if path.suffix != ".gguf" or not path.is_file():
+            from .l2d.errors import ModelLoadError
 
-        raise ModelLoadError(str(path), "the server needs an existing .gguf model file", argument="model")
-    return str(path)
+            raise ModelLoadError(str(path), "the server needs an existing .gguf model file", argument="model")
+    return str(dequantized_gguf(path) if dequantize else path)
+
+
+def dequantized_gguf(src: str | os.PathLike[str], dst: str | os.PathLike[str] | None = None) -> Path:
+    """A float32 copy of a GGUF model: every tensor dequantized, all metadata kept.
+
+    The local backend runs a GGUF's weights dequantized to float32 (that is how transformers
+    loads it); a server on this copy computes with the same weights, so its scores match the
+    local ones up to float32 rounding instead of differing by the quantized kernels' error.
+    Written once (atomically) to ``dst``, default ``cache_dir()/models/<name>.f32.gguf``;
+    about 4 bytes per parameter.
+
+    Raises:
+        ModelLoadError: the source cannot be read, or a tensor type cannot be dequantized.
+    """
+    import numpy as np
+    from gguf import GGMLQuantizationType, GGUFReader, GGUFValueType, GGUFWriter, LlamaFileType
+    from gguf.quants import dequantize
+
+    from .l2d.errors import ModelLoadError
+    from .l2d.hf import cache_dir
+
+    src = Path(src)
+    st = src.stat()
+    out = Path(dst) if dst is not None else cache_dir() / "models" / f"{src.stem}-{st.st_size:x}.f32.gguf"
+    if out.is_file():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    try:
+        reader = GGUFReader(str(src))
+        arch = str(reader.fields["general.architecture"].contents())
+        writer = GGUFWriter(str(tmp), arch)
+        for key, fld in reader.fields.items():
+            if key.startswith("GGUF.") or key in ("general.architecture", "general.file_type"):
+                continue  # the writer adds the header and architecture; the file type changes
+            vtype = fld.types[0]
+            sub = fld.types[1] if vtype == GGUFValueType.ARRAY and len(fld.types) > 1 else None
+            writer.add_key_value(key, fld.contents(), vtype, sub_type=sub)
+        writer.add_file_type(int(LlamaFileType.ALL_F32))
+        for t in reader.tensors:
+            if t.tensor_type in (GGMLQuantizationType.F32, GGMLQuantizationType.F16, GGMLQuantizationType.BF16):
+                data = np.asarray(t.data, dtype=np.float32)
+            else:
+                data = dequantize(t.data, t.tensor_type).astype(np.float32)
+            writer.add_tensor(t.name, np.ascontiguousarray(data.reshape(tuple(int(d) for d in reversed(t.shape)))))
+        writer.write_header_to_file()
+        writer.write_kv_data_to_file()
+        writer.write_tensors_to_file()
+        writer.close()
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, out)
+    except ModelLoadError:
+        raise
+    except Exception as exc:  # gguf raises KeyError/ValueError/NotImplementedError for odd files
+        raise ModelLoadError(str(src), f"cannot write a float32 copy ({type(exc).__name__}: {exc})") from exc
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return out
 
 
 def server_command(settings: ServeSettings) -> list[str]:
     """The argv that runs llama-cpp-python's server for ``settings`` (this interpreter)."""
     cmd = [
         sys.executable, "-m", "llama_cpp.server",
-        "--model", _model_path(settings.model),
+        "--model", _model_path(settings.model, settings.dequantize),
         "--host", settings.host,
         "--port", str(settings.port),
         "--n_ctx", str(settings.n_ctx),
@@ -273,6 +337,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument("--threads", type=int, default=None, help="llama.cpp threads (default: half the cores)")
     p.add_argument("--n-ctx", type=int, default=2048, help="context window in tokens")
     p.add_argument("--lora", default=None, help="LoRA adapter: a GGUF file, or a peft adapter directory (converted)")
+    p.add_argument(
+        "--dequantize",
+        action="store_true",
+        help="serve a float32 copy of the model (the local backend's exact weights)",
+    )
     p.add_argument("--print-command", action="store_true", help="print the server's command line and exit")
     p.add_argument(
         "--bench", type=int, default=None, metavar="N",
@@ -344,7 +413,13 @@ def _run(args: argparse.Namespace) -> int:
 
         lora = str(convert_lora_to_gguf(lora))
     settings = ServeSettings(
-        model=args.model, host=args.host, port=args.port, threads=args.threads, n_ctx=args.n_ctx, lora_path=lora
+        model=args.model,
+        host=args.host,
+        port=args.port,
+        threads=args.threads,
+        n_ctx=args.n_ctx,
+        lora_path=lora,
+        dequantize=args.dequantize,
     )
     cmd = server_command(settings)
     if args.print_command:
