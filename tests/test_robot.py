@@ -145,6 +145,8 @@ def test_contextual_calibration_divides_by_the_content_free_probabilities(experi
     view = raw.with_calibration(cf)  # shares the raw scores: nothing is scored again
     np.testing.assert_allclose(view.probabilities(ctx), expect, atol=1e-12)
     assert view.stats["cache_hits"] == len(ctx) and view.stats["scored"] == 0
+    backend.invalidate()  # the weights "changed" (as after a DPO round): no calibration any more
+    np.testing.assert_allclose(cal.probabilities(ctx), raw.probabilities(ctx), atol=1e-12)
     with pytest.raises(ValueError, match="calibration"):
         LanguageToDistribution(lib, R.ROBOT_TASK, backend, calibration="N/A")  # type: ignore[arg-type]
 

@@ -73,6 +73,10 @@ class LanguageToDistribution:
         calibration: content-free contexts (e.g. ``("N/A", "")``) for contextual calibration:
             ``p(s|c)`` is divided by the model's mean ``p(s|content-free)`` and renormalised,
             which removes the model's prior bias toward some names (no labels, no training).
+            It applies to the base model only: once the backend's weights change (a DPO round,
+            a loaded adapter), the scores are used as they are, since DPO learns the bias from
+            the pairs and dividing the tuned model by its own content-free probabilities would
+            undo what it learned (measured on the robot: p(calm) at calm steps fell to 0.01).
     """
 
     def __init__(
@@ -133,6 +137,8 @@ class LanguageToDistribution:
 
             self.backend = HFCausalLMBackend(model, batch_size=batch_size)
         self._cache: OrderedDict[tuple[int, str], NDArray[np.float64]] = OrderedDict()
+        # calibration is for the base model: the weights this L2D was built on
+        self._base_version = int(getattr(self.backend, "version", 0))
         self._last_good: NDArray[np.float64] | None = None
         self.stats = {"scored": 0, "cache_hits": 0, "fallbacks": 0}
 
@@ -268,8 +274,9 @@ class LanguageToDistribution:
         return out
 
     def _softmax(self, z: NDArray[np.float64], version: int) -> NDArray[np.float64]:
-        """``(B, S)`` probabilities from raw candidate log-probabilities (calibrated if asked)."""
-        if self.calibration:
+        """``(B, S)`` probabilities from raw candidate log-probabilities (calibrated if asked, for
+        the base model only: see ``calibration``)."""
+        if self.calibration and version == self._base_version:
             z = z - self._content_free_logp(version)
         p = np.exp(z - z.max(axis=1, keepdims=True))
         return p / p.sum(axis=1, keepdims=True)

@@ -88,7 +88,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument("--episodes", type=int, default=None)
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--threshold", type=int, default=None, help="new pairs per DPO round (default 240)")
-    p.add_argument("--dpo-rounds", type=int, default=None, help="maximum DPO rounds (default 4; -1: no limit)")
+    p.add_argument("--dpo-rounds", type=int, default=None, help="maximum DPO rounds (default 3; -1: no limit)")
     p.add_argument(
         "--scenario-set",
         choices=("factored", "direction"),

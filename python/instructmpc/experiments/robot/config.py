@@ -54,7 +54,7 @@ class RobotExperimentConfig:
     scenario_set: str = "factored"
     calibration: bool = True
     threshold: int = 240
-    dpo_rounds: int | None = 4
+    dpo_rounds: int | None = 3
     max_warmup_episodes: int = 8
     pairs_per_step: int = 2
     balance: bool = True
