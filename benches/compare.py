@@ -22,12 +22,12 @@ from pathlib import Path
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
-import scipy.linalg  # noqa: E402
+import numpy as np
+import scipy.linalg
 
-import instructmpc as im  # noqa: E402
-from instructmpc.control import perfect_predictions  # noqa: E402
-from instructmpc.envs.robot import RobotTracking  # noqa: E402
+import instructmpc as im
+from instructmpc.control import perfect_predictions
+from instructmpc.envs.robot import RobotTracking
 
 
 def median_time(fn: Callable[[], object], *, min_total: float = 0.4, repeats: int = 7) -> float:
@@ -47,8 +47,18 @@ def median_time(fn: Callable[[], object], *, min_total: float = 0.4, repeats: in
     return float(np.median(rounds))
 
 
-def numpy_rollout(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray, P: np.ndarray, K: np.ndarray,
-                  G: np.ndarray, x0: np.ndarray, w: np.ndarray, w_hat: np.ndarray) -> float:
+def numpy_rollout(
+    A: np.ndarray,
+    B: np.ndarray,
+    Q: np.ndarray,
+    R: np.ndarray,
+    P: np.ndarray,
+    K: np.ndarray,
+    G: np.ndarray,
+    x0: np.ndarray,
+    w: np.ndarray,
+    w_hat: np.ndarray,
+) -> float:
     """The reference closed loop in numpy: u_t = -K x_t - sum_j G_j w_hat[t, j] with the
     horizon shrinking at the end, gains precomputed (G stacked as m x k n)."""
     T, k, n = w_hat.shape

@@ -9,8 +9,6 @@ import sys
 import venv
 from pathlib import Path
 
-import pytest
-
 import instructmpc as im
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -22,7 +20,8 @@ def test_public_names_exist() -> None:
 
 
 def test_import_is_light() -> None:
-    code = "import sys, instructmpc; bad = [m for m in ('torch', 'transformers', 'trl', 'peft', 'scipy', 'cvxpy') if m in sys.modules]; print(bad)"
+    heavy = ("torch", "transformers", "trl", "peft", "scipy", "cvxpy")
+    code = f"import sys, instructmpc; print([m for m in {heavy!r} if m in sys.modules])"
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout.strip()
     assert out == "[]"
 
@@ -30,6 +29,7 @@ def test_import_is_light() -> None:
 def test_stubs_match_extension() -> None:
     out = subprocess.run(
         [sys.executable, "-m", "mypy.stubtest", "instructmpc._core", "--ignore-missing-stub"],
+        check=False,  # a mismatch is reported below with stubtest's own output
         capture_output=True,
         text=True,
         cwd=ROOT / "tests",  # so the installed package, not the source tree, is checked
@@ -41,7 +41,11 @@ def _wheel(tmp_path: Path) -> Path:
     built = sorted((ROOT / "dist").glob("instructmpc-*-abi3-*.whl"))
     if built:
         return built[-1]
-    subprocess.run([sys.executable, "-m", "maturin", "build", "--release", "--quiet", "--out", str(tmp_path / "dist")], cwd=ROOT, check=True)
+    subprocess.run(
+        [sys.executable, "-m", "maturin", "build", "--release", "--quiet", "--out", str(tmp_path / "dist")],
+        cwd=ROOT,
+        check=True,
+    )
     return sorted((tmp_path / "dist").glob("instructmpc-*.whl"))[-1]
 
 
@@ -59,5 +63,7 @@ def test_wheel_installs_into_fresh_venv(tmp_path: Path) -> None:
         "assert abs(P[0,0] - (1 + 5 ** 0.5) / 2) < 1e-12, P;"
         "print(im.__file__)"
     )
-    out = subprocess.run([str(py), "-c", code], check=True, capture_output=True, text=True, env=env, cwd=tmp_path).stdout
+    out = subprocess.run(
+        [str(py), "-c", code], check=True, capture_output=True, text=True, env=env, cwd=tmp_path
+    ).stdout
     assert str(env_dir) in out

@@ -60,7 +60,9 @@ def test_tailored_gradient_matches_finite_differences(robot: exp.Plant, h: int) 
         tp, tm = theta.copy(), theta.copy()
         tp[idx] += eps
         tm[idx] -= eps
-        fd[idx] = (sys.loss_reference("tailored", w_win, phi, tp) - sys.loss_reference("tailored", w_win, phi, tm)) / (2 * eps)
+        fd[idx] = (sys.loss_reference("tailored", w_win, phi, tp) - sys.loss_reference("tailored", w_win, phi, tm)) / (
+            2 * eps
+        )
     np.testing.assert_allclose(grad, fd, rtol=1e-6, atol=1e-6 * float(np.abs(fd).max()))
     assert np.all(grad[:, h:] == 0.0)
 
@@ -142,7 +144,9 @@ def test_hindsight_theta_matches_cvxpy(robot: exp.Plant, radius: float) -> None:
     assert hs.kkt_residual < 1e-9
     th = cp.Variable(quad.lin.shape[0])
     L = np.linalg.cholesky(quad.gram + 1e-12 * np.eye(quad.gram.shape[0]))
-    prob = cp.Problem(cp.Minimize(cp.sum_squares(L.T @ th) - 2 * quad.lin @ th + quad.const), [cp.norm(th, 2) <= radius])
+    prob = cp.Problem(
+        cp.Minimize(cp.sum_squares(L.T @ th) - 2 * quad.lin @ th + quad.const), [cp.norm(th, 2) <= radius]
+    )
     prob.solve(solver=cp.CLARABEL)
     assert hs.value <= prob.value + 1e-7 * max(1.0, abs(prob.value))
     assert hs.value == pytest.approx(prob.value, rel=1e-6, abs=1e-8)
@@ -184,7 +188,9 @@ def test_gradient_and_discrepancy_bounds_hold_at_random_points(robot: exp.Plant,
             _, g = sys.loss_grad(loss, w[t : t + h], phi[t], th)
             assert np.linalg.norm(g) <= Gt[t] * (1 + 1e-12)
             psi = v[t] - np.einsum("jab,jb->a", sys.M[:h], wh[t, :h])
-            g_true = -2.0 * np.einsum("p,jba,b->pja", phi[t], np.pad(sys.M[:h], ((0, k - h), (0, 0), (0, 0))), sys.H @ psi)
+            g_true = -2.0 * np.einsum(
+                "p,jba,b->pja", phi[t], np.pad(sys.M[:h], ((0, k - h), (0, 0), (0, 0))), sys.H @ psi
+            )
             gap = float(np.linalg.norm(g - g_true))
             if loss == "tailored":
                 assert gap == pytest.approx(LDt[t], rel=1e-9, abs=1e-12)
@@ -285,7 +291,9 @@ def test_cli_regret_small_run(tmp_path: Path, robot: exp.Plant) -> None:
     # Only this module's subcommand: the full CLI also imports the other experiments.
     parser = argparse.ArgumentParser(prog="instructmpc")
     exp.register(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["regret", "--out", str(tmp_path), "--T-max", "200", "--T-points", "2", "--episodes", "1", "--fixed-k", "2"])
+    args = parser.parse_args(
+        ["regret", "--out", str(tmp_path), "--T-max", "200", "--T-points", "2", "--episodes", "1", "--fixed-k", "2"]
+    )
     assert args.func is not None and args.T_max == 200 and args.fixed_k == [2]
     config = exp.RegretConfig(T_values=(60, 120), episodes=1, fixed_k=(2,), ld_k_max=3, ld_T=100)
     summary = exp.run(config, tmp_path, plants=[robot, exp.random_stable_plant()], log=False)
@@ -294,6 +302,12 @@ def test_cli_regret_small_run(tmp_path: Path, robot: exp.Plant) -> None:
     assert list(rows[0].keys())[:5] == ["loss", "T", "k", "regret", "bound"]
     assert len(rows) == 2 * 2 * 2 * 3
     assert all(r["holds"] == "True" for r in rows)
-    for name in ("regret_vs_T.png", "k_rule_vs_fixed.png", "loss_discrepancy_vs_k.png", "summary.json", "loss_discrepancy.csv"):
+    for name in (
+        "regret_vs_T.png",
+        "k_rule_vs_fixed.png",
+        "loss_discrepancy_vs_k.png",
+        "summary.json",
+        "loss_discrepancy.csv",
+    ):
         assert (tmp_path / name).stat().st_size > 0
     assert all(s["bound_holds"] for s in summary["loss_discrepancy"])

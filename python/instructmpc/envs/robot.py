@@ -34,10 +34,10 @@ from ..l2d.scenarios import ScenarioLibrary
 __all__ = [
     "COMPASS",
     "GUST_STEPS",
-    "RobotEpisode",
-    "RobotContextGenerator",
-    "RobotTracking",
     "ROBOT_TASK",
+    "RobotContextGenerator",
+    "RobotEpisode",
+    "RobotTracking",
     "build_scenario_library",
     "compass_direction",
     "gust_strength",
@@ -47,18 +47,37 @@ GUST_STEPS: tuple[int, ...] = (20, 25, 32, 35, 40, 84, 133, 145, 158, 215)
 COMPASS: tuple[str, ...] = ("east", "northeast", "north", "northwest", "west", "southwest", "south", "southeast")
 CALM = "calm"
 #: Scenario names, in library order: calm first, then the 8 compass directions the gust comes from.
-SCENARIO_NAMES: tuple[str, ...] = (CALM, "north", "northeast", "east", "southeast", "south", "southwest", "west", "northwest")
-ROBOT_TASK = (
-    "Robot wind forecast: name the direction a gust hitting the robot at this step comes from, or calm"
+SCENARIO_NAMES: tuple[str, ...] = (
+    CALM,
+    "north",
+    "northeast",
+    "east",
+    "southeast",
+    "south",
+    "southwest",
+    "west",
+    "northwest",
 )
+ROBOT_TASK = "Robot wind forecast: name the direction a gust hitting the robot at this step comes from, or calm"
 _OPPOSITE = {
-    "north": "south", "south": "north", "east": "west", "west": "east",
-    "northeast": "southwest", "southwest": "northeast", "northwest": "southeast", "southeast": "northwest",
+    "north": "south",
+    "south": "north",
+    "east": "west",
+    "west": "east",
+    "northeast": "southwest",
+    "southwest": "northeast",
+    "northwest": "southeast",
+    "southeast": "northwest",
 }
 _ADJ = {
-    "north": "northerly", "south": "southerly", "east": "easterly", "west": "westerly",
-    "northeast": "north-easterly", "northwest": "north-westerly",
-    "southeast": "south-easterly", "southwest": "south-westerly",
+    "north": "northerly",
+    "south": "southerly",
+    "east": "easterly",
+    "west": "westerly",
+    "northeast": "north-easterly",
+    "northwest": "north-westerly",
+    "southeast": "south-easterly",
+    "southwest": "south-westerly",
 }
 
 
@@ -172,9 +191,7 @@ def windows(w: NDArray[np.float64], k: int) -> NDArray[np.float64]:
     return np.stack([padded[t : t + k] for t in range(T)])
 
 
-def build_scenario_library(
-    env: RobotTracking, k: int = 10, episodes: int = 200, seed: int = 12345
-) -> ScenarioLibrary:
+def build_scenario_library(env: RobotTracking, k: int = 10, episodes: int = 200, seed: int = 12345) -> ScenarioLibrary:
     """Estimate the robot scenarios from ``episodes`` simulated historical episodes.
 
     Each step ``t <= T-k`` of history is labelled with its ground-truth scenario (the compass
@@ -303,7 +320,9 @@ class RobotContextGenerator:
             if nxt:
                 g = nxt[0]
                 z = episode.wind[g]
-                out.append(self._distract(_gust_sentence(fam_of[g], compass_direction(z), gust_strength(z), g - t), rng))
+                out.append(
+                    self._distract(_gust_sentence(fam_of[g], compass_direction(z), gust_strength(z), g - t), rng)
+                )
                 calm_text = None
             else:
                 if calm_text is None:

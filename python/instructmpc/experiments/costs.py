@@ -19,7 +19,7 @@ from .._core import LqMpc
 from ..control import perfect_predictions
 from ..envs.robot import RobotTracking
 
-__all__ = ["CostTableConfig", "CostRow", "cost_table", "register"]
+__all__ = ["CostRow", "CostTableConfig", "cost_table", "register"]
 
 
 @dataclass(frozen=True)
@@ -52,7 +52,13 @@ def cost_table(config: CostTableConfig = CostTableConfig()) -> list[CostRow]:
     j_mean = float(j_star.mean())
 
     def row(method: str, k: int, costs: np.ndarray) -> CostRow:
-        return CostRow(method, k, float(costs.mean()), float(costs.std(ddof=1)) if len(costs) > 1 else 0.0, float(costs.mean()) / j_mean)
+        return CostRow(
+            method,
+            k,
+            float(costs.mean()),
+            float(costs.std(ddof=1)) if len(costs) > 1 else 0.0,
+            float(costs.mean()) / j_mean,
+        )
 
     rows = [row("classic (w_hat = 0)", 0, base.rollout_batch(x0, w, np.zeros((config.episodes, config.T, 1, 4))))]
     for k in range(1, config.max_horizon + 1):

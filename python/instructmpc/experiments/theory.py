@@ -29,7 +29,7 @@ import csv
 import json
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -50,17 +50,17 @@ from ..theory.blas import blas_threads
 from ..theory.scenarios import ScenarioProcess
 
 __all__ = [
+    "LdRow",
     "Plant",
     "RegretConfig",
     "RegretRow",
-    "LdRow",
-    "robot_plant",
-    "random_stable_plant",
-    "regret_experiment",
-    "loss_discrepancy_experiment",
     "loglog_slope",
-    "run",
+    "loss_discrepancy_experiment",
+    "random_stable_plant",
     "register",
+    "regret_experiment",
+    "robot_plant",
+    "run",
 ]
 
 
@@ -196,7 +196,9 @@ def _ball(plant: Plant, k: int, scale: float) -> ParameterBall:
     return ParameterBall(scale * plant.process.W * float(np.sqrt(plant.process.p * k)))
 
 
-def regret_cell(plant: Plant, loss: str, k: int, k_rule: str, w: NDArray[np.float64], phi: NDArray[np.float64], config: RegretConfig) -> tuple[RegretRow, list[dict[str, Any]]]:
+def regret_cell(
+    plant: Plant, loss: str, k: int, k_rule: str, w: NDArray[np.float64], phi: NDArray[np.float64], config: RegretConfig
+) -> tuple[RegretRow, list[dict[str, Any]]]:
     """One cell of the grid on episodes w (E, T, n), phi (E, T, p)."""
     t0 = time.perf_counter()
     E, T, n = w.shape
@@ -213,33 +215,72 @@ def regret_cell(plant: Plant, loss: str, k: int, k_rule: str, w: NDArray[np.floa
         quad = sys.regret_quadratic(w[e], phi[e])
         hs = hindsight_theta(quad, ball)
         wh_star = sys.model.predict(phi[e], hs.theta.reshape(sys.model.shape))
-        costs = sys.mpc.rollout_batch(x0, np.stack([w[e], w[e]]), np.stack([res.w_hat[e], wh_star]), threads=config.threads)
+        costs = sys.mpc.rollout_batch(
+            x0, np.stack([w[e], w[e]]), np.stack([res.w_hat[e], wh_star]), threads=config.threads
+        )
         direct = float(costs[0] - costs[1])
         gap_online = float(sys.mpc.regret_terms(w[e], res.w_hat[e]).sum())
         identity = gap_online - hs.value
         ld = sys.loss_discrepancies(loss, w[e], phi[e], ball)
         b = theorem1_bound(T, k, ball.diameter, G, ld)
         per.append(
-            dict(plant=plant.name, k_rule=k_rule, loss=loss, T=T, k=k, episode=e, regret=direct, regret_identity=identity, bound=b.total, bound_simplified=b.simplified, cost_gap=gap_online, hindsight_gap=hs.value, hindsight_active=hs.active, kkt_residual=hs.kkt_residual, ld_sum=float(ld.sum()), distance=b.distance_term, step=b.step_term, discrepancy=b.discrepancy_term, delay=b.delay_term)
+            {
+                "plant": plant.name,
+                "k_rule": k_rule,
+                "loss": loss,
+                "T": T,
+                "k": k,
+                "episode": e,
+                "regret": direct,
+                "regret_identity": identity,
+                "bound": b.total,
+                "bound_simplified": b.simplified,
+                "cost_gap": gap_online,
+                "hindsight_gap": hs.value,
+                "hindsight_active": hs.active,
+                "kkt_residual": hs.kkt_residual,
+                "ld_sum": float(ld.sum()),
+                "distance": b.distance_term,
+                "step": b.step_term,
+                "discrepancy": b.discrepancy_term,
+                "delay": b.delay_term,
+            }
         )
     reg = np.array([r["regret"] for r in per])
     bnd = np.array([r["bound"] for r in per])
     row = RegretRow(
-        loss=loss, T=T, k=k, regret=float(reg.mean()), bound=float(bnd.mean()), plant=plant.name, k_rule=k_rule, episodes=E,
-        regret_std=float(reg.std(ddof=1)) if E > 1 else 0.0, regret_max=float(reg.max()),
+        loss=loss,
+        T=T,
+        k=k,
+        regret=float(reg.mean()),
+        bound=float(bnd.mean()),
+        plant=plant.name,
+        k_rule=k_rule,
+        episodes=E,
+        regret_std=float(reg.std(ddof=1)) if E > 1 else 0.0,
+        regret_max=float(reg.max()),
         bound_simplified=float(np.mean([r["bound_simplified"] for r in per])),
-        max_regret_over_bound=float(np.max(reg / bnd)), holds=bool(np.all(reg <= bnd)),
+        max_regret_over_bound=float(np.max(reg / bnd)),
+        holds=bool(np.all(reg <= bnd)),
         identity_gap=float(max(abs(r["regret"] - r["regret_identity"]) for r in per)),
-        cost_gap=float(np.mean([r["cost_gap"] for r in per])), hindsight_gap=float(np.mean([r["hindsight_gap"] for r in per])),
-        G=G, D=ball.diameter, ld_sum=float(np.mean([r["ld_sum"] for r in per])),
-        bound_distance=float(np.mean([r["distance"] for r in per])), bound_step=float(np.mean([r["step"] for r in per])),
-        bound_discrepancy=float(np.mean([r["discrepancy"] for r in per])), bound_delay=float(np.mean([r["delay"] for r in per])),
-        max_grad_norm=max_gn, seconds=time.perf_counter() - t0,
+        cost_gap=float(np.mean([r["cost_gap"] for r in per])),
+        hindsight_gap=float(np.mean([r["hindsight_gap"] for r in per])),
+        G=G,
+        D=ball.diameter,
+        ld_sum=float(np.mean([r["ld_sum"] for r in per])),
+        bound_distance=float(np.mean([r["distance"] for r in per])),
+        bound_step=float(np.mean([r["step"] for r in per])),
+        bound_discrepancy=float(np.mean([r["discrepancy"] for r in per])),
+        bound_delay=float(np.mean([r["delay"] for r in per])),
+        max_grad_norm=max_gn,
+        seconds=time.perf_counter() - t0,
     )
     return row, per
 
 
-def regret_experiment(plants: Sequence[Plant], config: RegretConfig, log: bool = True) -> tuple[list[RegretRow], list[dict[str, Any]]]:
+def regret_experiment(
+    plants: Sequence[Plant], config: RegretConfig, log: bool = True
+) -> tuple[list[RegretRow], list[dict[str, Any]]]:
     """The full grid: plants × (rule, fixed k) × losses × T."""
     rows: list[RegretRow] = []
     episodes: list[dict[str, Any]] = []
@@ -248,14 +289,18 @@ def regret_experiment(plants: Sequence[Plant], config: RegretConfig, log: bool =
         for ti, T in enumerate(config.T_values):
             rng = np.random.default_rng([config.seed, pi, ti])
             sample = plant.process.sample(config.episodes, T, rng)
-            ks = [("rule", horizon_rule(T, rho))] + [(f"fixed", k) for k in config.fixed_k]
+            ks = [("rule", horizon_rule(T, rho))] + [("fixed", k) for k in config.fixed_k]
             for rule, k in ks:
                 for loss in config.losses:
                     row, per = regret_cell(plant, loss, k, rule, sample.w, sample.phi, config)
                     rows.append(row)
                     episodes.extend(per)
                     if log:
-                        print(f"{plant.name:24s} {rule:5s} k={k:3d} {loss:8s} T={T:6d} regret={row.regret:11.4g} bound={row.bound:11.4g} holds={row.holds} ({row.seconds:.1f}s)", flush=True)
+                        print(
+                            f"{plant.name:24s} {rule:5s} k={k:3d} {loss:8s} T={T:6d} regret={row.regret:11.4g} "
+                            f"bound={row.bound:11.4g} holds={row.holds} ({row.seconds:.1f}s)",
+                            flush=True,
+                        )
     return rows, episodes
 
 
@@ -272,10 +317,19 @@ def loss_discrepancy_experiment(plant: Plant, config: RegretConfig) -> list[LdRo
     for k in range(1, config.ld_k_max + 1):
         sys = TheorySystem(plant.A, plant.B, plant.Q, plant.R, k, plant.process.p)
         ball = _ball(plant, k, config.radius_scale)
-        lds = np.concatenate([sys.loss_discrepancies("tailored", sample.w[e], sample.phi[e], ball)[: config.ld_T - k] for e in range(config.episodes)])
+        lds = np.concatenate(
+            [
+                sys.loss_discrepancies("tailored", sample.w[e], sample.phi[e], ball)[: config.ld_T - k]
+                for e in range(config.episodes)
+            ]
+        )
         nF = cst.paper_norm_F
         paper = 2 * L * plant.process.W * nP**2 * nH * nF**k / (1 - nF) ** 2 if nF < 1 else float("nan")
-        rows.append(LdRow(plant.name, k, float(lds.max()), float(lds.mean()), float(cst.at(k)), paper, cst.C, cst.rho, cst.C_F, nF))
+        rows.append(
+            LdRow(
+                plant.name, k, float(lds.max()), float(lds.mean()), float(cst.at(k)), paper, cst.C, cst.rho, cst.C_F, nF
+            )
+        )
     return rows
 
 
@@ -302,15 +356,31 @@ def summarize(rows: Sequence[RegretRow], ld_rows: Sequence[LdRow]) -> dict[str, 
     out: dict[str, Any] = {"regret": [], "loss_discrepancy": []}
     keys = sorted({(r.plant, r.k_rule, r.k if r.k_rule == "fixed" else -1, r.loss) for r in rows})
     for plant, rule, kk, loss in keys:
-        sel = sorted((r for r in rows if r.plant == plant and r.k_rule == rule and r.loss == loss and (rule == "rule" or r.k == kk)), key=lambda r: r.T)
+        sel = sorted(
+            (
+                r
+                for r in rows
+                if r.plant == plant and r.k_rule == rule and r.loss == loss and (rule == "rule" or r.k == kk)
+            ),
+            key=lambda r: r.T,
+        )
         out["regret"].append(
-            dict(plant=plant, k_rule=rule if rule == "rule" else f"fixed k={kk}", loss=loss, T=[r.T for r in sel], k=[r.k for r in sel],
-                 regret=[r.regret for r in sel], bound=[r.bound for r in sel], cost_gap=[r.cost_gap for r in sel],
-                 slope_regret=loglog_slope([r.T for r in sel], [r.regret for r in sel]),
-                 slope_bound=loglog_slope([r.T for r in sel], [r.bound for r in sel]),
-                 slope_cost_gap=loglog_slope([r.T for r in sel], [r.cost_gap for r in sel]),
-                 all_hold=all(r.holds for r in sel), max_regret_over_bound=max(r.max_regret_over_bound for r in sel),
-                 max_identity_gap=max(r.identity_gap for r in sel))
+            {
+                "plant": plant,
+                "k_rule": rule if rule == "rule" else f"fixed k={kk}",
+                "loss": loss,
+                "T": [r.T for r in sel],
+                "k": [r.k for r in sel],
+                "regret": [r.regret for r in sel],
+                "bound": [r.bound for r in sel],
+                "cost_gap": [r.cost_gap for r in sel],
+                "slope_regret": loglog_slope([r.T for r in sel], [r.regret for r in sel]),
+                "slope_bound": loglog_slope([r.T for r in sel], [r.bound for r in sel]),
+                "slope_cost_gap": loglog_slope([r.T for r in sel], [r.cost_gap for r in sel]),
+                "all_hold": all(r.holds for r in sel),
+                "max_regret_over_bound": max(r.max_regret_over_bound for r in sel),
+                "max_identity_gap": max(r.identity_gap for r in sel),
+            }
         )
     for plant in sorted({r.plant for r in ld_rows}):
         lsel = [r for r in ld_rows if r.plant == plant]
@@ -318,7 +388,17 @@ def summarize(rows: Sequence[RegretRow], ld_rows: Sequence[LdRow]) -> dict[str, 
         ld = np.array([r.ld_max for r in lsel])
         ok = ld > 1e-13 * ld.max()
         rate = float(np.exp(np.polyfit(ks[ok], np.log(ld[ok]), 1)[0])) if ok.sum() >= 2 else float("nan")
-        out["loss_discrepancy"].append(dict(plant=plant, rho=lsel[0].rho, fitted_rate=rate, C=lsel[0].C, C_F=lsel[0].C_F, norm_F=lsel[0].norm_F, bound_holds=bool(all(r.ld_max <= r.c_rho_k * (1 + 1e-9) for r in lsel))))
+        out["loss_discrepancy"].append(
+            {
+                "plant": plant,
+                "rho": lsel[0].rho,
+                "fitted_rate": rate,
+                "C": lsel[0].C,
+                "C_F": lsel[0].C_F,
+                "norm_F": lsel[0].norm_F,
+                "bound_holds": bool(all(r.ld_max <= r.c_rho_k * (1 + 1e-9) for r in lsel)),
+            }
+        )
     return out
 
 
@@ -333,14 +413,22 @@ def plot(rows: Sequence[RegretRow], ld_rows: Sequence[LdRow], out: Path) -> list
     paths = []
     colors = {"tailored": "C0", "mse": "C1", "mae": "C2"}
     fig, axes = plt.subplots(1, len(plants), figsize=(6 * len(plants), 4.5), squeeze=False)
-    for ax, plant in zip(axes[0], plants):
+    for ax, plant in zip(axes[0], plants, strict=True):
         for loss in LOSSES:
-            sel = sorted((r for r in rows if r.plant == plant and r.k_rule == "rule" and r.loss == loss), key=lambda r: r.T)
+            sel = sorted(
+                (r for r in rows if r.plant == plant and r.k_rule == "rule" and r.loss == loss), key=lambda r: r.T
+            )
             if not sel:
                 continue
             T = [r.T for r in sel]
             reg = np.array([r.regret for r in sel])
-            ax.plot(T, np.where(reg > 0, reg, np.nan), "o-", color=colors[loss], label=f"{loss}: regret (slope {loglog_slope(T, reg):.2f})")
+            ax.plot(
+                T,
+                np.where(reg > 0, reg, np.nan),
+                "o-",
+                color=colors[loss],
+                label=f"{loss}: regret (slope {loglog_slope(T, reg):.2f})",
+            )
             ax.plot(T, [r.bound for r in sel], "--", color=colors[loss], alpha=0.7, label=f"{loss}: Theorem 1 bound")
         ax.set_xscale("log")
         ax.set_yscale("log")
@@ -358,16 +446,33 @@ def plot(rows: Sequence[RegretRow], ld_rows: Sequence[LdRow], out: Path) -> list
     for col, plant in enumerate(plants):
         rules = sorted({(r.k_rule, r.k if r.k_rule == "fixed" else -1) for r in rows if r.plant == plant})
         for ri, (rule, kk) in enumerate(rules):
-            sel = sorted((r for r in rows if r.plant == plant and r.loss == "tailored" and r.k_rule == rule and (rule == "rule" or r.k == kk)), key=lambda r: r.T)
+            sel = sorted(
+                (
+                    r
+                    for r in rows
+                    if r.plant == plant and r.loss == "tailored" and r.k_rule == rule and (rule == "rule" or r.k == kk)
+                ),
+                key=lambda r: r.T,
+            )
             if not sel:
                 continue
             T = [r.T for r in sel]
             lab = "k = ⌈log_(1/ρ) T⌉" if rule == "rule" else f"k = {kk}"
             reg = np.array([r.regret for r in sel])
-            axes[0, col].plot(T, np.where(reg > 0, reg, np.nan), "o-", color=f"C{ri}", label=f"{lab}: regret (slope {loglog_slope(T, reg):.2f})")
+            axes[0, col].plot(
+                T,
+                np.where(reg > 0, reg, np.nan),
+                "o-",
+                color=f"C{ri}",
+                label=f"{lab}: regret (slope {loglog_slope(T, reg):.2f})",
+            )
             axes[0, col].plot(T, [r.bound for r in sel], "--", color=f"C{ri}", alpha=0.7, label=f"{lab}: bound")
-            axes[1, col].plot(T, [r.cost_gap / r.T for r in sel], "o-", color=f"C{ri}", label=f"{lab}: (J(θ_1:T) − J*)/T")
-            axes[1, col].plot(T, [r.hindsight_gap / r.T for r in sel], ":", color=f"C{ri}", label=f"{lab}: (J(θ*) − J*)/T")
+            axes[1, col].plot(
+                T, [r.cost_gap / r.T for r in sel], "o-", color=f"C{ri}", label=f"{lab}: (J(θ_1:T) − J*)/T"
+            )
+            axes[1, col].plot(
+                T, [r.hindsight_gap / r.T for r in sel], ":", color=f"C{ri}", label=f"{lab}: (J(θ*) − J*)/T"
+            )
         for ax in axes[:, col]:
             ax.set_xscale("log")
             ax.grid(True, which="both", alpha=0.3)
@@ -384,14 +489,18 @@ def plot(rows: Sequence[RegretRow], ld_rows: Sequence[LdRow], out: Path) -> list
 
     lplants = list(dict.fromkeys(r.plant for r in ld_rows))
     fig, axes = plt.subplots(1, len(lplants), figsize=(6 * len(lplants), 4.5), squeeze=False)
-    for ax, plant in zip(axes[0], lplants):
+    for ax, plant in zip(axes[0], lplants, strict=True):
         lsel = [r for r in ld_rows if r.plant == plant]
         ks = [r.k for r in lsel]
         ax.semilogy(ks, [r.ld_max for r in lsel], "o-", label="max_t LD_t (exact)")
         ax.semilogy(ks, [r.ld_mean for r in lsel], "s-", ms=3, label="mean_t LD_t")
-        ax.semilogy(ks, [r.c_rho_k for r in lsel], "k--", label=f"C ρ^k, ρ = ρ(F) = {lsel[0].rho:.3f}, C = {lsel[0].C:.3g}")
+        ax.semilogy(
+            ks, [r.c_rho_k for r in lsel], "k--", label=f"C ρ^k, ρ = ρ(F) = {lsel[0].rho:.3f}, C = {lsel[0].C:.3g}"
+        )
         if np.isfinite(lsel[0].paper_formula):
-            ax.semilogy(ks, [r.paper_formula for r in lsel], "k:", label=f"paper's formula with ‖F‖ = {lsel[0].norm_F:.3f}")
+            ax.semilogy(
+                ks, [r.paper_formula for r in lsel], "k:", label=f"paper's formula with ‖F‖ = {lsel[0].norm_F:.3f}"
+            )
         ax.set_xlabel("horizon k")
         ax.set_ylabel("LD(L_t, ψ_t'Hψ_t)")
         ax.set_title(f"{plant}\ntailored-loss discrepancy (‖F‖₂ = {lsel[0].norm_F:.2f})", fontsize=10)
@@ -425,34 +534,52 @@ def _run(config: RegretConfig, out: Path, plants: Sequence[Plant] | None, log: b
     _write_csv(out / "loss_discrepancy.csv", ld_rows)
     summary = summarize(rows, ld_rows)
     summary["config"] = asdict(config)
-    summary["plants"] = [dict(name=p.name, rho=p.rho(), W=p.process.W, p=p.process.p, n=p.process.n) for p in plants]
-    summary["seconds"] = dict(regret=t_regret, loss_discrepancy=t_ld)
+    summary["plants"] = [
+        {"name": p.name, "rho": p.rho(), "W": p.process.W, "p": p.process.p, "n": p.process.n} for p in plants
+    ]
+    summary["seconds"] = {"regret": t_regret, "loss_discrepancy": t_ld}
     plot(rows, ld_rows, out)
     (out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
     if log:
         for s in summary["regret"]:
-            print(f"{s['plant']:24s} {s['k_rule']:10s} {s['loss']:8s} slope(regret)={s['slope_regret']:.3f} slope(bound)={s['slope_bound']:.3f} all_hold={s['all_hold']} max(regret/bound)={s['max_regret_over_bound']:.3g}")
+            print(
+                f"{s['plant']:24s} {s['k_rule']:10s} {s['loss']:8s} slope(regret)={s['slope_regret']:.3f} "
+                f"slope(bound)={s['slope_bound']:.3f} all_hold={s['all_hold']} "
+                f"max(regret/bound)={s['max_regret_over_bound']:.3g}"
+            )
         for s in summary["loss_discrepancy"]:
-            print(f"{s['plant']:24s} LD decay rate {s['fitted_rate']:.4f} vs rho {s['rho']:.4f}; LD <= C rho^k: {s['bound_holds']}")
+            print(
+                f"{s['plant']:24s} LD decay rate {s['fitted_rate']:.4f} vs rho {s['rho']:.4f}; "
+                f"LD <= C rho^k: {s['bound_holds']}"
+            )
         print(f"regret grid {t_regret:.1f}s, LD vs k {t_ld:.1f}s")
     return summary
 
 
 def _cmd(args: argparse.Namespace) -> int:
-    T_values = tuple(int(round(v)) for v in np.logspace(2, np.log10(args.T_max), args.T_points))
-    config = RegretConfig(T_values=T_values, episodes=args.episodes, seed=args.seed, fixed_k=tuple(args.fixed_k), threads=args.threads)
+    T_values = tuple(round(v) for v in np.logspace(2, np.log10(args.T_max), args.T_points))
+    config = RegretConfig(
+        T_values=T_values, episodes=args.episodes, seed=args.seed, fixed_k=tuple(args.fixed_k), threads=args.threads
+    )
     run(config, Path(args.out))
     return 0
 
 
 def register(subparsers: Any) -> None:
     """Adds ``regret`` to the CLI."""
-    p = subparsers.add_parser("regret", help="Theorem 1 measured: regret vs T, bound, loss discrepancy vs k (theory mode)", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "regret",
+        help="Theorem 1 measured: regret vs T, bound, loss discrepancy vs k (theory mode)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--out", default="results/theory", help="output directory (default: results/theory)")
     p.add_argument("--T-max", type=float, default=1e4, help="largest T (default 1e4); T grid is log-spaced from 100")
     p.add_argument("--T-points", type=int, default=5, help="number of T values (default 5)")
     p.add_argument("--episodes", type=int, default=4, help="episodes per cell (default 4)")
-    p.add_argument("--fixed-k", type=int, nargs="*", default=[1, 4], help="fixed horizons compared with the k rule (default 1 4)")
+    p.add_argument(
+        "--fixed-k", type=int, nargs="*", default=[1, 4], help="fixed horizons compared with the k rule (default 1 4)"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="rayon threads (default: all cores)")
     p.set_defaults(func=_cmd)

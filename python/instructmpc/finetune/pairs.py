@@ -37,7 +37,9 @@ def scenario_distances(window: ArrayLike, trajectories: ArrayLike) -> NDArray[np
     if W.ndim != 3:
         raise InvalidArgumentError("trajectories", f"expected shape (S, k, n), got {W.shape}")
     if w.ndim != 2 or w.shape[1] != W.shape[2] or not (1 <= w.shape[0] <= W.shape[1]):
-        raise InvalidArgumentError("window", f"expected shape (h, {W.shape[2]}) with 1 <= h <= {W.shape[1]}, got {w.shape}")
+        raise InvalidArgumentError(
+            "window", f"expected shape (h, {W.shape[2]}) with 1 <= h <= {W.shape[1]}, got {w.shape}"
+        )
     if not np.all(np.isfinite(w)):
         raise InvalidArgumentError("window", "contains non-finite values")
     diff = W[:, : w.shape[0]] - w[None]

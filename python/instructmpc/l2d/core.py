@@ -31,9 +31,7 @@ def sanitize_context(text: str, max_chars: int = 2000) -> str:
     """
     if not isinstance(text, str):
         raise InvalidArgumentError("contexts", f"each context must be a str, got {type(text).__name__}")
-    cleaned = "".join(
-        " " if unicodedata.category(ch) in ("Cc", "Cf", "Cs", "Co", "Zl", "Zp") else ch for ch in text
-    )
+    cleaned = "".join(" " if unicodedata.category(ch) in ("Cc", "Cf", "Cs", "Co", "Zl", "Zp") else ch for ch in text)
     cleaned = _WS.sub(" ", cleaned).strip()
     return cleaned[:max_chars].rstrip()
 
@@ -207,7 +205,9 @@ class LanguageToDistribution:
         try:
             items = list(contexts)
         except TypeError:
-            raise InvalidArgumentError("contexts", f"expected a list of strings, got {type(contexts).__name__}") from None
+            raise InvalidArgumentError(
+                "contexts", f"expected a list of strings, got {type(contexts).__name__}"
+            ) from None
         return [sanitize_context(c, self.max_context_chars) for c in items]
 
     def probabilities(self, contexts: Sequence[str]) -> NDArray[np.float64]:
@@ -292,7 +292,7 @@ class LanguageToDistribution:
         view = copy.copy(self)
         view.calibration = tuple(calibration)
         view._cf_logp = None
-        view.stats = {k: 0 for k in self.stats}
+        view.stats = dict.fromkeys(self.stats, 0)
         view._last_good = None
         return view
 
@@ -302,7 +302,9 @@ class LanguageToDistribution:
         when the backend's version changes (e.g. after a DPO round)."""
         if self._cf_logp is None or self._cf_logp[0] != version:
             cf = [sanitize_context(c, self.max_context_chars) for c in self.calibration]
-            lp = np.asarray(self.backend.score(self.prefix, [self._query(c) for c in cf], self.candidates), dtype=np.float64)
+            lp = np.asarray(
+                self.backend.score(self.prefix, [self._query(c) for c in cf], self.candidates), dtype=np.float64
+            )
             q = np.exp(lp - lp.max(axis=1, keepdims=True))
             q /= q.sum(axis=1, keepdims=True)
             self._cf_logp = (version, np.log(np.maximum(q.mean(axis=0), 1e-300)))

@@ -25,7 +25,12 @@ def _loaded_openblas() -> list[str]:
     maps = Path("/proc/self/maps")
     if not maps.exists():
         return []
-    libs = {tok for line in maps.read_text().splitlines() for tok in line.split() if "openblas" in tok.lower() and ".so" in tok}
+    libs = {
+        tok
+        for line in maps.read_text().splitlines()
+        for tok in line.split()
+        if "openblas" in tok.lower() and ".so" in tok
+    }
     return sorted(libs)
 
 

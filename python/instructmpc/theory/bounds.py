@@ -30,7 +30,15 @@ from numpy.typing import ArrayLike, NDArray
 
 from ..errors import InvalidParameterError
 
-__all__ = ["Theorem1Bound", "Corollary1Constant", "learning_rates", "theorem1_bound", "gelfand_constant", "corollary1_constant", "horizon_rule"]
+__all__ = [
+    "Corollary1Constant",
+    "Theorem1Bound",
+    "corollary1_constant",
+    "gelfand_constant",
+    "horizon_rule",
+    "learning_rates",
+    "theorem1_bound",
+]
 
 
 def learning_rates(T: int, k: int, D: float, G: float) -> NDArray[np.float64]:
@@ -115,7 +123,9 @@ def corollary1_constant(P: ArrayLike, H: ArrayLike, F: ArrayLike, L: float, W: f
     nP = float(np.linalg.norm(np.asarray(P), 2))
     nH = float(np.linalg.norm(np.asarray(H), 2))
     C = 2.0 * L * W * nP**2 * nH * C_F**2 / (1.0 - rho) ** 2
-    return Corollary1Constant(C=C, rho=rho, C_F=C_F, L=float(L), W=float(W), paper_norm_F=float(np.linalg.norm(np.asarray(F), 2)))
+    return Corollary1Constant(
+        C=C, rho=rho, C_F=C_F, L=float(L), W=float(W), paper_norm_F=float(np.linalg.norm(np.asarray(F), 2))
+    )
 
 
 def horizon_rule(T: int, rho: float) -> int:

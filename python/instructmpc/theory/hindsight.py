@@ -86,4 +86,6 @@ def hindsight_theta(quad: RegretQuadratic, ball: ParameterBall, tol: float = 1e-
         active = True
     resid = G @ theta + mu * theta - b
     kkt = float(np.linalg.norm(resid)) / bnorm
-    return HindsightSolution(theta=theta, value=quad.value(theta), multiplier=float(mu), active=active, kkt_residual=kkt)
+    return HindsightSolution(
+        theta=theta, value=quad.value(theta), multiplier=float(mu), active=active, kkt_residual=kkt
+    )

@@ -96,7 +96,7 @@ class ScenarioProcess:
         """Draws E episodes of T steps: w (E, T, n), phi (E, T, p), scenario (E, T)."""
         if episodes < 1 or T < 1:
             raise InvalidParameterError(f"episodes, T: must be >= 1, got {episodes}, {T}")
-        p, n = self.p, self.n
+        p = self.p
         mu = np.asarray(self.means, dtype=np.float64)
         s = np.empty((episodes, T), dtype=np.int64)
         s[:, 0] = rng.integers(0, p, size=episodes)

@@ -15,7 +15,6 @@ quadratic in θ (see :class:`RegretQuadratic`).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -135,7 +134,9 @@ class TheorySystem:
         return np.einsum("jba,tb->tja", self.M, hv, optimize=True)
 
     # ------------------------------------------------------------------ losses
-    def loss_grad(self, loss: str, w_window: ArrayLike, phi: ArrayLike, theta: ArrayLike) -> tuple[float, NDArray[np.float64]]:
+    def loss_grad(
+        self, loss: str, w_window: ArrayLike, phi: ArrayLike, theta: ArrayLike
+    ) -> tuple[float, NDArray[np.float64]]:
         """L(θ) and ∇_θ L (p, k, n) of one window (Rust, closed form): w_window (h, n)."""
         _check_loss(loss)
         val, grad = self.core.loss_grad(loss, w_window, phi, theta)
@@ -162,7 +163,7 @@ class TheorySystem:
         w = self._w(w)
         steps = w.shape[0]
         ph = self._phi(phi, steps)
-        p, k, n = self.model.shape
+        _, k, n = self.model.shape
         v = self.disturbance_sums(w)[:steps]
         h = self.horizons(steps)
         full = h == k
@@ -232,12 +233,28 @@ class TheorySystem:
             # gap = −2φ⊗(w_win − U) + 2(φφ')⊗(I − X_h)θ
             idx = np.minimum(np.arange(steps)[:, None] + np.arange(self.k)[None, :], steps - 1)
             win = w[idx] * mask
-            return 2.0 * pn * np.linalg.norm((win - U).reshape(steps, -1), axis=1) + 2.0 * r * pn**2 * self.i_minus_x[h - 1]
+            return (
+                2.0 * pn * np.linalg.norm((win - U).reshape(steps, -1), axis=1)
+                + 2.0 * r * pn**2 * self.i_minus_x[h - 1]
+            )
         # mae: gap = −φ⊗sign + 2φ⊗U − 2(φφ')⊗X_h θ
-        return pn * np.sqrt(h * self.n) + 2.0 * pn * np.linalg.norm(U.reshape(steps, -1), axis=1) + 2.0 * r * pn**2 * self.sigma[h - 1]
+        return (
+            pn * np.sqrt(h * self.n)
+            + 2.0 * pn * np.linalg.norm(U.reshape(steps, -1), axis=1)
+            + 2.0 * r * pn**2 * self.sigma[h - 1]
+        )
 
     # ------------------------------------------------------------------ the online algorithm
-    def online(self, loss: str, w: ArrayLike, phi: ArrayLike, ball: ParameterBall, grad_bound: float, theta0: Optional[ArrayLike] = None, threads: Optional[int] = None) -> OnlineResult:
+    def online(
+        self,
+        loss: str,
+        w: ArrayLike,
+        phi: ArrayLike,
+        ball: ParameterBall,
+        grad_bound: float,
+        theta0: ArrayLike | None = None,
+        threads: int | None = None,
+    ) -> OnlineResult:
         """Delayed projected OGD (Rust): w (E, T, n) or (T, n), phi (E, T, p) or (T, p).
 
         ``θ_{t+1} = Π_Θ(θ_t − η_t ∇L_{t−k+1}(θ_{t−k+1}))``, ``η_t = D/(G√(2(2k−1)(t+1)))``,
@@ -251,10 +268,17 @@ class TheorySystem:
             w_arr, ph = w_arr[None], ph[None]
         th0 = np.zeros(self.model.shape) if theta0 is None else self.model.check_theta(theta0, "theta0")
         out = self.core.online_batch(loss, w_arr, ph, th0, float(ball.radius), float(grad_bound), threads)
-        res = OnlineResult(w_hat=np.asarray(out["w_hat"]), losses=np.asarray(out["losses"]), grad_norms=np.asarray(out["grad_norms"]), theta_final=np.asarray(out["theta_final"]))
+        res = OnlineResult(
+            w_hat=np.asarray(out["w_hat"]),
+            losses=np.asarray(out["losses"]),
+            grad_norms=np.asarray(out["grad_norms"]),
+            theta_final=np.asarray(out["theta_final"]),
+        )
         return res
 
-    def online_reference(self, loss: str, w: ArrayLike, phi: ArrayLike, ball: ParameterBall, grad_bound: float) -> NDArray[np.float64]:
+    def online_reference(
+        self, loss: str, w: ArrayLike, phi: ArrayLike, ball: ParameterBall, grad_bound: float
+    ) -> NDArray[np.float64]:
         """The same algorithm in plain numpy for one episode (slow; tests): returns w_hat
         (T, k, n). Gradients by the closed forms, evaluated at θ_{t−k+1} kept in a history."""
         _check_loss(loss)

@@ -1,4 +1,4 @@
-"""Throughput of L2D scoring and the time of one DPO round (``python -m instructmpc.l2d.bench``).
+"""Throughput of L2D scoring and the time of one DPO round (``python benches/l2d_bench.py``).
 
 Prints JSON: contexts/s cold (batched, and one at a time), cached, for the thread count in use,
 and the time of a 240-pair DPO round (prompt-shared engine) plus the per-step time of trl's
@@ -26,10 +26,10 @@ def main() -> None:
 
     import torch
 
-    from ..envs import robot as R
-    from ..finetune import DpoSettings, PreferenceStore, dpo_round
-    from .core import LanguageToDistribution
-    from .hf import HFCausalLMBackend
+    from instructmpc.envs import robot as R
+    from instructmpc.finetune import DpoSettings, PreferenceStore, dpo_round
+    from instructmpc.l2d.core import LanguageToDistribution
+    from instructmpc.l2d.hf import HFCausalLMBackend
 
     env = R.RobotTracking()
     lib = R.build_scenario_library(env, k=10, episodes=200, seed=12345)
@@ -65,11 +65,22 @@ def main() -> None:
     if not args.no_dpo and os.path.exists(args.pairs):
         pairs = PreferenceStore(args.pairs).pairs()[:240]
         m = dpo_round(l2d, pairs, DpoSettings())
-        out["dpo_round_prompt_shared"] = {"pairs": m.pairs_used, "steps": m.steps, "seconds": m.seconds, "s_per_step": m.seconds / m.steps}
+        out["dpo_round_prompt_shared"] = {
+            "pairs": m.pairs_used,
+            "steps": m.steps,
+            "seconds": m.seconds,
+            "s_per_step": m.seconds / m.steps,
+        }
         if args.trl_steps > 0:
-            fresh = LanguageToDistribution(lib, R.ROBOT_TASK, model=HFCausalLMBackend(None, num_threads=torch.get_num_threads()))
+            fresh = LanguageToDistribution(
+                lib, R.ROBOT_TASK, model=HFCausalLMBackend(None, num_threads=torch.get_num_threads())
+            )
             mt = dpo_round(fresh, pairs, DpoSettings(engine="trl", max_steps=args.trl_steps, batch_size=8))
-            out["dpo_trl_8_pairs_per_step"] = {"steps": mt.steps, "seconds": mt.seconds, "s_per_step": mt.seconds / mt.steps}
+            out["dpo_trl_8_pairs_per_step"] = {
+                "steps": mt.steps,
+                "seconds": mt.seconds,
+                "s_per_step": mt.seconds / mt.steps,
+            }
     out["loadavg_1min_end"] = os.getloadavg()[0]
     print(json.dumps(out, indent=1))
 
