@@ -45,6 +45,15 @@ def test_config_validation_error_is_one_line_naming_the_option(tmp_path: Path) -
     _assert_one_line_error(proc, "regret", "--fixed-k")
 
 
+@pytest.mark.parametrize(
+    ("option", "value"), [("--episodes", "-1"), ("--episodes", "0"), ("--seed", "-1"), ("--max-horizon", "-3")]
+)
+def test_costs_bad_option_is_one_line(tmp_path: Path, option: str, value: str) -> None:
+    proc = _run(["costs", option, value, "--out", str(tmp_path / "c.csv")], tmp_path)
+    assert value in _assert_one_line_error(proc, "costs", option)
+    assert proc.stdout == "" and not (tmp_path / "c.csv").exists()  # rejected before any work
+
+
 def test_experiment_config_error_and_missing_model_path(tmp_path: Path) -> None:
     pytest.importorskip("torch")
     proc = _run(["robot", "--episodes", "-1", "--out", str(tmp_path / "out")], tmp_path)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import numbers
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,22 +19,38 @@ import numpy as np
 from .._core import LqMpc
 from ..control import perfect_predictions
 from ..envs.robot import RobotTracking
+from ..l2d.errors import InvalidArgumentError
 
 __all__ = ["CostRow", "CostTableConfig", "cost_table", "register"]
 
 
 @dataclass(frozen=True)
 class CostTableConfig:
-    """Episodes of T steps (seeded), horizons 1..max_horizon."""
+    """Episodes of T steps (seeded), horizons 1..max_horizon (0: only classic MPC and J*).
+
+    Raises:
+        InvalidArgumentError: ``episodes`` or ``T`` below 1, ``seed`` or ``max_horizon`` below 0.
+    """
 
     episodes: int = 20
     seed: int = 0
     max_horizon: int = 10
     T: int = 240
 
+    def __post_init__(self) -> None:
+        # Checked here, not deep in numpy: -1 episodes would otherwise end in np.stack's
+        # "need at least one array", and a negative max_horizon would silently mean 0.
+        for name, low in (("episodes", 1), ("seed", 0), ("max_horizon", 0), ("T", 1)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < low:
+                raise InvalidArgumentError(name, f"must be an integer >= {low}, got {value!r}")
+
 
 @dataclass(frozen=True)
 class CostRow:
+    """One method's row: total cost over an episode (mean, sample std over episodes) and the
+    mean's ratio to the mean offline optimum J*; ``horizon`` is k (0 for classic, T for J*)."""
+
     method: str
     horizon: int
     mean_cost: float
@@ -70,6 +87,7 @@ def cost_table(config: CostTableConfig = CostTableConfig()) -> list[CostRow]:
 
 
 def format_table(rows: list[CostRow]) -> str:
+    """The rows as an aligned text table (one line per method, header first)."""
     lines = [f"{'method':<22}{'k':>5}{'mean cost':>14}{'std':>12}{'/ J*':>9}"]
     for r in rows:
         k = "-" if r.method.startswith("classic") else ("T" if r.method.startswith("offline") else str(r.horizon))
