@@ -118,13 +118,15 @@ def test_refused_connection_is_typed_immediate_and_never_a_prior() -> None:
     from instructmpc.serve_model import free_port
 
     url = f"http://127.0.0.1:{free_port()}/v1"  # nothing listens there
-    l2d = LanguageToDistribution(_library(), ROBOT_TASK, model=url)
     t0 = time.perf_counter()
     with pytest.raises(ServerUnreachableError) as info:
-        l2d.probabilities(["Weather radar: the air is calm."])
+        # the L2D asks the server for its model id (part of the cache key) when it is built
+        LanguageToDistribution(_library(), ROBOT_TASK, model=url)
     assert time.perf_counter() - t0 < 2.0  # refused is not transient: no back-off
-    assert info.value.url.startswith(url.rsplit("/v1", 1)[0]) and "refused" in info.value.reason
-    assert l2d.stats["fallbacks"] == 0
+    assert info.value.url == url + "/models" and "refused" in info.value.reason
+    backend = ServedBackend(url, ServedSettings(max_retries=3))
+    with pytest.raises(ServerUnreachableError):
+        backend.score("Wind:", [" calm"], [" calm"])
 
 
 # -- a tiny loopback handler for malformed answers -------------------------------------------
@@ -287,7 +289,9 @@ def test_candidates_outside_the_first_top_n_are_asked_again(server, local_l2d) -
     wide = ServedBackend(server.url)
     args = (local_l2d.prefix, [local_l2d.suffix(c) for c in contexts], local_l2d.candidates)
     np.testing.assert_allclose(narrow.score(*args), wide.score(*args), atol=1e-5)
-    assert narrow.stats["retried_top_n"] == len(contexts)
+    # the first prompt is asked again with every token; later ones with the depth it showed
+    assert 1 <= narrow.stats["retried_top_n"] <= len(contexts)
+    assert narrow._top_hint[tuple(local_l2d.candidates)] > 1
     capped = ServedBackend(server.url, ServedSettings(top_logprobs=1, max_top_logprobs=2))
     with pytest.raises(CandidateMissingError):
         capped.score(*args)
@@ -390,3 +394,10 @@ def test_adapter_without_a_managed_server_is_refused(server, tmp_path) -> None: 
     backend = ServedBackend(server.url)
     with pytest.raises(AdapterUnsupportedError, match="lora_path"):
         backend.load_adapter(adapter)
+    # the loop's helper then switches the L2D to the local (tuned) backend, and says so
+    from instructmpc.l2d.served import AdapterFallbackWarning, push_adapter
+
+    l2d = LanguageToDistribution(_library(), ROBOT_TASK, model=backend)
+    with pytest.warns(AdapterFallbackWarning, match="scoring locally"):
+        assert push_adapter(l2d, adapter, hf) == "local"
+    assert l2d.backend is hf

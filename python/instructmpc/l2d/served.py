@@ -50,6 +50,7 @@ from numpy.typing import NDArray
 from .errors import InvalidArgumentError, ScoringError
 
 __all__ = [
+    "AdapterFallbackWarning",
     "AdapterUnsupportedError",
     "CandidateMissingError",
     "MalformedResponseError",
@@ -62,6 +63,7 @@ __all__ = [
     "ServerTimeoutError",
     "ServerUnreachableError",
     "is_server_url",
+    "push_adapter",
 ]
 
 ServerKind = Literal["llama-cpp-python", "llama.cpp", "vllm", "openai"]
@@ -483,6 +485,7 @@ class ServedBackend:
         self._adapter: str = ""
         self._generation = 0
         self._single: dict[tuple[str, ...], bool] = {}
+        self._top_hint: dict[tuple[str, ...], int] = {}  # candidates -> N that covered them so far
         self.stats = {"requests": 0, "retried_top_n": 0}
 
     # -- identity -----------------------------------------------------------------------
@@ -601,7 +604,7 @@ class ServedBackend:
 
     def _run(self, jobs: Sequence[Callable[[], None]]) -> None:
         """Run ``jobs`` on the bounded pool; the first failure is raised, the rest cancelled."""
-        if len(jobs) == 1 or self.settings.concurrency == 1:
+        if len(jobs) <= 1 or self.settings.concurrency == 1:
             for job in jobs:
                 job()
             return
@@ -645,7 +648,7 @@ class ServedBackend:
         if not caps.prompt_lists:
             per = 1
         n_max = min(caps.max_top, s.max_top_logprobs or caps.max_top)
-        n0 = min(max(s.top_logprobs, len(candidates)), n_max)
+        key = tuple(candidates)
         out = np.empty((len(prompts), len(candidates)), dtype=np.float64)
 
         def fill(row: int, top: dict[str, float], final: bool) -> bool:
@@ -660,7 +663,16 @@ class ServedBackend:
             if missing:
                 return False
             out[row] = [top[c] for c in candidates]
+            # Learn how deep the candidates sit, so later requests ask for enough at once (a
+            # large N costs the server time: it detokenizes and sends every listed token).
+            worst = float(out[row].min())
+            rank = 1 + sum(1 for v in top.values() if v > worst)
+            with self._lock:
+                self._top_hint[key] = min(n_max, max(self._top_hint.get(key, 0), 2 * rank))
             return True
+
+        def n_first() -> int:
+            return min(max(s.top_logprobs, len(candidates), self._top_hint.get(key, 0)), n_max)
 
         retry: list[int] = []
         retry_lock = threading.Lock()
@@ -668,27 +680,45 @@ class ServedBackend:
         def first(start: int) -> Callable[[], None]:
             def job() -> None:
                 chunk = prompts[start : start + per]
-                ans = self._completions(self._next_token_payload(chunk, n0))
+                n = n_first()
+                ans = self._completions(self._next_token_payload(chunk, n))
                 for i, ch in enumerate(_choices(ans, url, len(chunk))):
-                    if not fill(start + i, _top_next(ch, caps.fmt, url), final=n0 >= n_max):
+                    if not fill(start + i, _top_next(ch, caps.fmt, url), final=n >= n_max):
                         with retry_lock:
                             retry.append(start + i)
 
             return job
 
-        self._run([first(st) for st in range(0, len(prompts), per)])
-        if retry:
-            self.stats["retried_top_n"] += len(retry)
-
-            def again(row: int) -> Callable[[], None]:
-                def job() -> None:
-                    ans = self._completions(self._next_token_payload([prompts[row]], n_max))
-                    fill(row, _top_next(_choices(ans, url, 1)[0], caps.fmt, url), final=True)
-
-                return job
-
-            self._run([again(r) for r in sorted(retry)])
+        jobs = [first(st) for st in range(0, len(prompts), per)]
+        if key not in self._top_hint and len(jobs) > 1:
+            self._run(jobs[:1])  # learns the depth of the candidates before the rest go out
+            self._run(self._retry_full(retry, prompts, n_max, fill, caps.fmt, url))
+            retry.clear()
+            jobs = jobs[1:]
+        self._run(jobs)
+        self._run(self._retry_full(retry, prompts, n_max, fill, caps.fmt, url))
         return out
+
+    def _retry_full(
+        self,
+        rows: list[int],
+        prompts: list[str],
+        n_max: int,
+        fill: Callable[[int, dict[str, float], bool], bool],
+        fmt: str,
+        url: str,
+    ) -> list[Callable[[], None]]:
+        """Jobs that ask again, with the largest N, for the prompts whose candidates were missing."""
+        self.stats["retried_top_n"] += len(rows)
+
+        def again(row: int) -> Callable[[], None]:
+            def job() -> None:
+                ans = self._completions(self._next_token_payload([prompts[row]], n_max))
+                fill(row, _top_next(_choices(ans, url, 1)[0], fmt, url), True)
+
+            return job
+
+        return [again(r) for r in sorted(rows)]
 
     def _score_echo(self, prompts: list[str], candidates: Sequence[str]) -> NDArray[np.float64]:
         caps = self._caps()
@@ -812,6 +842,54 @@ class ServedBackend:
             )
         scales = [{"id": a.get("id"), "scale": 1.0 if a in match else 0.0} for a in listed if isinstance(a, dict)]
         self._http.call("POST", "/lora-adapters", scales)
+
+
+class AdapterFallbackWarning(UserWarning):
+    """A fine-tuned adapter could not be put on the server: the L2D now scores locally."""
+
+
+def push_adapter(
+    l2d: Any,
+    adapter_dir: str | os.PathLike[str],
+    local_backend: Any,
+    *,
+    base_config: str | os.PathLike[str] | None = None,
+) -> str:
+    """After a DPO round, make ``l2d`` score with the new adapter: on its server if the server
+    can take it (:meth:`ServedBackend.load_adapter`), else locally.
+
+    Args:
+        l2d: a :class:`~instructmpc.l2d.LanguageToDistribution` (or anything with a ``backend``
+            attribute) that scores with a :class:`ServedBackend`.
+        adapter_dir: the adapter :func:`~instructmpc.finetune.dpo.save_adapter` wrote.
+        local_backend: the local backend that was trained (it holds the tuned model); the L2D
+            switches to it when the server cannot take the adapter.
+        base_config: passed to :meth:`ServedBackend.load_adapter`.
+
+    Returns:
+        ``"served"`` or ``"local"``; the switch to local scoring is announced with an
+        :class:`AdapterFallbackWarning` naming the reason.
+    """
+    import warnings
+
+    backend = l2d.backend
+    if not isinstance(backend, ServedBackend):
+        raise InvalidArgumentError(
+            "l2d", f"does not score with a served model (its backend is {type(backend).__name__})"
+        )
+    try:
+        backend.load_adapter(adapter_dir, base_config=base_config)
+    except AdapterUnsupportedError as exc:
+        warnings.warn(
+            f"the adapter {adapter_dir} cannot be put on {backend.url} ({exc.reason}); scoring locally from now on",
+            AdapterFallbackWarning,
+            stacklevel=2,
+        )
+        l2d.backend = local_backend
+        if hasattr(l2d, "clear_cache"):
+            l2d.clear_cache()
+        return "local"
+    return "served"
 
 
 def _replace(settings: ServedSettings, **changes: Any) -> ServedSettings:
