@@ -269,19 +269,50 @@ def test_bad_inputs_raise_typed_errors(robot_lq: tuple[np.ndarray, ...]) -> None
         (lambda: ScenarioProcess(means=np.zeros((2, 3)), noise=0.1, stay=1.5), InvalidParameterError, "stay"),
         (lambda: exp.RegretConfig(losses=("huber",)), InvalidParameterError, "losses"),
         (lambda: theorem1_bound(3, 2, 1.0, 2.0, [0.1, -0.2, 0.0]), InvalidParameterError, "ld"),
+        (lambda: theorem1_bound(3, 2, 1.0, 2.0, [0.1, 0.2]), InvalidParameterError, "ld"),
+        (lambda: theorem1_bound(3, 2, 1.0, 2.0, [0.1, np.nan, 0.0]), InvalidParameterError, "ld"),
+        (lambda: learning_rates(0, 2, 1.0, 1.0), InvalidParameterError, "T"),
+        (lambda: learning_rates(5, 0, 1.0, 1.0), InvalidParameterError, "k"),
+        (lambda: learning_rates(5, 2, 0.0, 1.0), InvalidParameterError, "D"),
+        (lambda: learning_rates(5, 2, 1.0, float("nan")), InvalidParameterError, "G"),
+        (lambda: gelfand_constant(np.diag([1.0, 0.5])), InvalidParameterError, "rho"),
+        (lambda: ParameterBall(float("inf")), InvalidParameterError, "radius"),
+        (lambda: AffineL2D(0, 2, 2), InvalidParameterError, "n"),
+        (lambda: AffineL2D(4, 2, True), InvalidParameterError, "p"),  # type: ignore[arg-type]
+        (lambda: AffineL2D(4, 3, 2).check_theta(np.zeros((2, 3, 3))), ShapeError, "theta"),
+        (lambda: AffineL2D(4, 3, 2).check_theta(np.full((2, 3, 4), np.inf)), NonFiniteError, "theta"),
+        (lambda: AffineL2D(4, 3, 2).check_phi(np.ones((5, 3))), ShapeError, "phi"),
+        (lambda: AffineL2D(4, 3, 2).check_phi(np.full((5, 2), np.nan)), NonFiniteError, "phi"),
+        (lambda: AffineL2D(4, 3, 2).predict(np.ones((2, 5, 2)), np.zeros((2, 3, 4))), ShapeError, "phi"),
+        (lambda: ScenarioProcess(means=np.zeros(3), noise=0.1), ShapeError, "means"),
+        (lambda: ScenarioProcess(means=np.full((2, 3), np.nan), noise=0.1), InvalidParameterError, "means"),
+        (lambda: ScenarioProcess(means=np.zeros((2, 3)), noise=0.1, epsilon=-0.1), InvalidParameterError, "epsilon"),
+        (lambda: ScenarioProcess(means=np.zeros((2, 3)), noise=0.1, support=(3,)), InvalidParameterError, "support"),
+        (lambda: _process().sample(0, 5, np.random.default_rng(0)), InvalidParameterError, "episodes"),
+        (lambda: _process().sample(2, 0, np.random.default_rng(0)), InvalidParameterError, "T"),
+        (lambda: exp.RegretConfig(T_values=(1, 10)), InvalidParameterError, "T_values"),
+        (lambda: exp.RegretConfig(episodes=0), InvalidParameterError, "episodes"),
+        (lambda: exp.RegretConfig(fixed_k=(2, 0)), InvalidParameterError, "fixed_k"),
+        (lambda: exp.RegretConfig(radius_scale=0.0), InvalidParameterError, "radius_scale"),
+    ]
+    sys = TheorySystem(A, B, Q, R, 2, 2)
+    cases += [
+        (lambda: sys.loss_grad("l2", np.zeros((1, 4)), np.ones(2), np.zeros((2, 2, 4))), InvalidParameterError, "loss"),
+        (lambda: sys.regret_quadratic(np.zeros((5, 4)), np.ones((4, 2))), ShapeError, "phi"),
+        (lambda: sys.regret_quadratic(np.zeros((5, 3)), np.ones((5, 2))), ShapeError, "w"),
     ]
     for fn, cls, arg in cases:
         with pytest.raises(cls) as info:
             fn()
-        assert isinstance(info.value, ValueError)
-        assert arg in str(info.value), (arg, str(info.value))
-    sys = TheorySystem(A, B, Q, R, 2, 2)
-    with pytest.raises(InvalidParameterError, match="loss"):
-        sys.loss_grad("l2", np.zeros((1, 4)), np.ones(2), np.zeros((2, 2, 4)))
-    with pytest.raises(ShapeError, match="phi"):
-        sys.regret_quadratic(np.zeros((5, 4)), np.ones((4, 2)))
-    with pytest.raises(ShapeError, match="w"):
-        sys.regret_quadratic(np.zeros((5, 3)), np.ones((5, 2)))
+        err = info.value
+        assert isinstance(err, ValueError)
+        # the argument is a structured attribute, and the message does not repeat it
+        assert err.argument == arg, (arg, err.argument, str(err))
+        assert str(err) == f"{arg}: {err.message}" and not err.message.startswith(f"{arg}:"), str(err)
+
+
+def _process() -> ScenarioProcess:
+    return ScenarioProcess(means=np.eye(2), noise=0.1)
 
 
 # ---------------------------------------------------------------- the CLI

@@ -125,16 +125,16 @@ class RegretConfig:
 
     def __post_init__(self) -> None:
         if not self.T_values or min(self.T_values) < 2:
-            raise InvalidParameterError(f"T_values: need T >= 2, got {self.T_values}")
+            raise InvalidParameterError("T_values", f"need T >= 2, got {self.T_values}")
         if self.episodes < 1:
-            raise InvalidParameterError(f"episodes: must be >= 1, got {self.episodes}")
+            raise InvalidParameterError("episodes", f"must be >= 1, got {self.episodes}")
         for loss in self.losses:
             if loss not in LOSSES:
-                raise InvalidParameterError(f"losses: unknown loss {loss!r}; choose from {LOSSES}")
+                raise InvalidParameterError("losses", f"unknown loss {loss!r}; choose from {LOSSES}")
         if any(k < 1 for k in self.fixed_k):
-            raise InvalidParameterError(f"fixed_k: horizons must be >= 1, got {self.fixed_k}")
+            raise InvalidParameterError("fixed_k", f"horizons must be >= 1, got {self.fixed_k}")
         if not (np.isfinite(self.radius_scale) and self.radius_scale > 0):
-            raise InvalidParameterError(f"radius_scale: must be finite and > 0, got {self.radius_scale}")
+            raise InvalidParameterError("radius_scale", f"must be finite and > 0, got {self.radius_scale}")
 
 
 @dataclass(frozen=True)

@@ -43,8 +43,12 @@ __all__ = [
 
 def learning_rates(T: int, k: int, D: float, G: float) -> NDArray[np.float64]:
     """``η_t = D / (G √(2(2k−1)(t+1)))``, t = 0..T−1."""
-    if T < 1 or k < 1 or not (D > 0 and G > 0):
-        raise InvalidParameterError(f"learning_rates: need T, k >= 1 and D, G > 0, got T={T}, k={k}, D={D}, G={G}")
+    for name, value in (("T", T), ("k", k)):
+        if value < 1:
+            raise InvalidParameterError(name, f"must be >= 1, got {value}")
+    for name, bound in (("D", D), ("G", G)):
+        if not bound > 0:  # also rejects NaN
+            raise InvalidParameterError(name, f"must be > 0, got {bound}")
     return D / (G * np.sqrt(2.0 * (2 * k - 1) * (np.arange(T) + 1.0)))
 
 
@@ -68,9 +72,9 @@ def theorem1_bound(T: int, k: int, D: float, G: float, ld: ArrayLike) -> Theorem
     eta = learning_rates(T, k, D, G)
     ld_arr = np.asarray(ld, dtype=np.float64)
     if ld_arr.ndim == 1 and ld_arr.shape[0] != T:
-        raise InvalidParameterError(f"ld: expected {T} values, got {ld_arr.shape[0]}")
+        raise InvalidParameterError("ld", f"expected {T} values, got {ld_arr.shape[0]}")
     if np.any(ld_arr < 0) or not np.all(np.isfinite(ld_arr)):
-        raise InvalidParameterError("ld: loss discrepancies must be finite and >= 0")
+        raise InvalidParameterError("ld", "loss discrepancies must be finite and >= 0")
     ld_sum = float(ld_arr.sum())
     disc = D * ld_sum
     delay = (k - 1) * G * D
@@ -89,7 +93,7 @@ def gelfand_constant(F: ArrayLike, rho: float | None = None, powers: int = 2000)
     Fm = np.asarray(F, dtype=np.float64)
     r = float(np.abs(np.linalg.eigvals(Fm)).max()) if rho is None else float(rho)
     if not 0 < r < 1:
-        raise InvalidParameterError(f"rho: the closed loop must be stable with rho in (0, 1), got {r}")
+        raise InvalidParameterError("rho", f"the closed loop must be stable with rho in (0, 1), got {r}")
     best, cur = 1.0, np.eye(Fm.shape[0])
     scale = 1.0
     for _ in range(powers):

@@ -81,7 +81,9 @@ def hindsight_theta(quad: RegretQuadratic, ball: ParameterBall, tol: float = 1e-
             cand = mu - step
             mu = cand if lo < cand < hi else 0.5 * (lo + hi)
         else:
-            raise ConvergenceError("hindsight_theta: secular equation did not converge in 200 iterations")
+            raise ConvergenceError(
+                None, "hindsight_theta: secular equation did not converge in 200 iterations", iterations=200
+            )
         theta = V @ (beta / (lam + mu))
         active = True
     resid = G @ theta + mu * theta - b

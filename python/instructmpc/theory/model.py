@@ -26,8 +26,9 @@ __all__ = ["AffineL2D", "ParameterBall"]
 
 
 def _finite(name: str, arr: NDArray[np.float64]) -> None:
-    if not np.all(np.isfinite(arr)):
-        raise NonFiniteError(f"{name}: contains NaN or inf")
+    bad = np.flatnonzero(~np.isfinite(arr))
+    if bad.size:
+        raise NonFiniteError(name, f"contains NaN or inf at flat index {bad[0]}", index=int(bad[0]))
 
 
 @dataclass(frozen=True)
@@ -38,7 +39,7 @@ class ParameterBall:
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.radius) and self.radius > 0):
-            raise InvalidParameterError(f"radius: must be finite and > 0, got {self.radius!r}")
+            raise InvalidParameterError("radius", f"must be finite and > 0, got {self.radius!r}")
 
     @property
     def diameter(self) -> float:
@@ -66,7 +67,7 @@ class AffineL2D:
         for name in ("n", "k", "p"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
-                raise InvalidParameterError(f"{name}: must be an integer >= 1, got {v!r}")
+                raise InvalidParameterError(name, f"must be an integer >= 1, got {v!r}")
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -80,14 +81,14 @@ class AffineL2D:
     def check_theta(self, theta: ArrayLike, name: str = "theta") -> NDArray[np.float64]:
         th = np.asarray(theta, dtype=np.float64)
         if th.shape != self.shape:
-            raise ShapeError(f"{name}: expected shape {self.shape} (p, k, n), got {th.shape}")
+            raise ShapeError(name, f"expected shape {self.shape} (p, k, n), got {th.shape}")
         _finite(name, th)
         return th
 
     def check_phi(self, phi: ArrayLike, name: str = "phi") -> NDArray[np.float64]:
         ph = np.asarray(phi, dtype=np.float64)
         if ph.ndim < 1 or ph.shape[-1] != self.p:
-            raise ShapeError(f"{name}: last axis must be the {self.p} features, got shape {ph.shape}")
+            raise ShapeError(name, f"last axis must be the {self.p} features, got shape {ph.shape}")
         _finite(name, ph)
         return ph
 
@@ -97,7 +98,7 @@ class AffineL2D:
         ignores them anyway)."""
         ph = self.check_phi(phi)
         if ph.ndim != 2:
-            raise ShapeError(f"phi: must be 2-dimensional (T, p), got shape {ph.shape}")
+            raise ShapeError("phi", f"must be 2-dimensional (T, p), got shape {ph.shape}")
         th = self.check_theta(theta)
         w_hat = np.einsum("tp,pjn->tjn", ph, th)
         steps = ph.shape[0]

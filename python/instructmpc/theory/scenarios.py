@@ -62,17 +62,17 @@ class ScenarioProcess:
     def __post_init__(self) -> None:
         mu = np.asarray(self.means, dtype=np.float64)
         if mu.ndim != 2 or mu.shape[0] < 1 or mu.shape[1] < 1:
-            raise ShapeError(f"means: expected shape (p, n) with p, n >= 1, got {mu.shape}")
+            raise ShapeError("means", f"expected shape (p, n) with p, n >= 1, got {mu.shape}")
         if not np.all(np.isfinite(mu)):
-            raise InvalidParameterError("means: contains NaN or inf")
+            raise InvalidParameterError("means", "contains NaN or inf")
         for name, lo, hi in (("stay", 0.0, 1.0), ("accuracy", 0.0, 1.0), ("epsilon", 0.0, 1.0)):
             v = float(getattr(self, name))
             if not (lo <= v <= hi):
-                raise InvalidParameterError(f"{name}: must be in [{lo}, {hi}], got {v!r}")
+                raise InvalidParameterError(name, f"must be in [{lo}, {hi}], got {v!r}")
         if not (np.isfinite(self.noise) and self.noise >= 0):
-            raise InvalidParameterError(f"noise: must be finite and >= 0, got {self.noise!r}")
+            raise InvalidParameterError("noise", f"must be finite and >= 0, got {self.noise!r}")
         if any((not 0 <= i < mu.shape[1]) for i in self.support):
-            raise InvalidParameterError(f"support: indices must be in [0, {mu.shape[1]}), got {self.support}")
+            raise InvalidParameterError("support", f"indices must be in [0, {mu.shape[1]}), got {self.support}")
 
     @property
     def p(self) -> int:
@@ -94,8 +94,9 @@ class ScenarioProcess:
 
     def sample(self, episodes: int, T: int, rng: np.random.Generator) -> ScenarioSample:
         """Draws E episodes of T steps: w (E, T, n), phi (E, T, p), scenario (E, T)."""
-        if episodes < 1 or T < 1:
-            raise InvalidParameterError(f"episodes, T: must be >= 1, got {episodes}, {T}")
+        for name, value in (("episodes", episodes), ("T", T)):
+            if value < 1:
+                raise InvalidParameterError(name, f"must be >= 1, got {value}")
         p = self.p
         mu = np.asarray(self.means, dtype=np.float64)
         s = np.empty((episodes, T), dtype=np.int64)

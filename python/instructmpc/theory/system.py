@@ -31,7 +31,7 @@ LOSSES: tuple[str, ...] = ("tailored", "mse", "mae")
 
 def _check_loss(loss: str) -> str:
     if loss not in LOSSES:
-        raise InvalidParameterError(f"loss: must be one of {LOSSES}, got {loss!r}")
+        raise InvalidParameterError("loss", f"must be one of {LOSSES}, got {loss!r}")
     return loss
 
 
@@ -79,7 +79,7 @@ class TheorySystem:
 
     def __init__(self, A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike, horizon: int, features: int) -> None:
         if not isinstance(features, (int, np.integer)) or isinstance(features, bool) or features < 1:
-            raise InvalidParameterError(f"features: must be an integer >= 1, got {features!r}")
+            raise InvalidParameterError("features", f"must be an integer >= 1, got {features!r}")
         self.mpc = LqMpc(A, B, Q, R, horizon=horizon)
         self.core = TheoryCore.from_mpc(self.mpc)  # shares the controller: one DARE solve
         self.k = int(horizon)
@@ -107,13 +107,13 @@ class TheorySystem:
     def _w(self, w: ArrayLike) -> NDArray[np.float64]:
         arr = np.asarray(w, dtype=np.float64)
         if arr.ndim != 2 or arr.shape[1] != self.n:
-            raise ShapeError(f"w: expected shape (T, {self.n}), got {arr.shape}")
+            raise ShapeError("w", f"expected shape (T, {self.n}), got {arr.shape}")
         return arr
 
     def _phi(self, phi: ArrayLike, steps: int) -> NDArray[np.float64]:
         ph = self.model.check_phi(phi)
         if ph.shape != (steps, self.model.p):
-            raise ShapeError(f"phi: expected shape ({steps}, {self.model.p}), got {ph.shape}")
+            raise ShapeError("phi", f"expected shape ({steps}, {self.model.p}), got {ph.shape}")
         return ph
 
     def horizons(self, steps: int) -> NDArray[np.int64]:
