@@ -16,12 +16,15 @@ import numpy as np
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--contexts", type=int, default=96)
-    ap.add_argument("--pairs", default="results/robot/run/pairs.jsonl")
-    ap.add_argument("--threads", default="auto")
-    ap.add_argument("--no-dpo", action="store_true")
-    ap.add_argument("--trl-steps", type=int, default=2)
+    """Parses the command line, runs the measurements and prints them as one JSON object."""
+    ap = argparse.ArgumentParser(description="L2D scoring throughput and DPO round time (bundled SmolLM2-135M).")
+    ap.add_argument("--contexts", type=int, default=96, help="distinct robot contexts to score")
+    ap.add_argument(
+        "--pairs", default="results/robot/run/pairs.jsonl", help="preference pairs for the DPO part (skipped if absent)"
+    )
+    ap.add_argument("--threads", default="auto", help="torch threads: an integer or 'auto'")
+    ap.add_argument("--no-dpo", action="store_true", help="scoring only")
+    ap.add_argument("--trl-steps", type=int, default=2, help="trl DPOTrainer steps to time (0: skip)")
     args = ap.parse_args()
 
     import torch
@@ -57,9 +60,10 @@ def main() -> None:
     out["cached_ctx_per_s"] = 5 * len(ctx) / (time.perf_counter() - t0)
     l2d.clear_cache()
     t0 = time.perf_counter()
-    for c in ctx[:16]:
+    singles = ctx[:16]
+    for c in singles:
         l2d.probabilities([c])
-    out["cold_one_at_a_time_ctx_per_s"] = 16 / (time.perf_counter() - t0)
+    out["cold_one_at_a_time_ctx_per_s"] = len(singles) / (time.perf_counter() - t0)  # < 16 with --contexts < 16
     out["mean_suffix_tokens"] = float(np.mean([len(backend.encode(l2d.suffix(c))) for c in ctx]))
     out["prefix_tokens"] = len(backend.encode(l2d.prefix))
     if not args.no_dpo and os.path.exists(args.pairs):
