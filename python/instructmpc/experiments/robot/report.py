@@ -176,7 +176,7 @@ def plot(exp: Any) -> Path:
         ax.set_title(title)
         ax.set_xlabel("east")
         ax.set_ylabel("north")
-    pts = np.concatenate([*zoom_pts, y[zoom_lo:zoom_hi + 1]]) if zoom_pts else y
+    pts = np.concatenate([*zoom_pts, y[zoom_lo : zoom_hi + 1]]) if zoom_pts else y
     lo_xy, hi_xy = pts.min(0) - 0.25, pts.max(0) + 0.25
     axes[1].set_xlim(lo_xy[0], hi_xy[0])
     axes[1].set_ylim(lo_xy[1], hi_xy[1])
