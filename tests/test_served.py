@@ -198,7 +198,7 @@ def _choice(top: dict[str, Any]) -> dict[str, Any]:
 def test_malformed_answers_are_typed_errors(scripted, answer, error, needle) -> None:  # type: ignore[no-untyped-def]
     handler, url = scripted
     handler.answer = answer
-    backend = ServedBackend(url, ServedSettings(max_retries=0, max_top_logprobs=20))
+    backend = ServedBackend(url, ServedSettings(max_retries=0, max_top_logprobs=20, mode="next_token"))
     with pytest.raises(error, match=needle) as info:
         backend.score("Forecast:", [" x, the expected scenario is"], [" calm", " north"])
     assert info.value.url == url + "/completions"
@@ -207,7 +207,7 @@ def test_malformed_answers_are_typed_errors(scripted, answer, error, needle) -> 
 def test_http_client_error_is_typed_and_not_retried(scripted) -> None:  # type: ignore[no-untyped-def]
     handler, url = scripted
     handler.status, handler.answer = 422, {"detail": "bad request"}
-    backend = ServedBackend(url, ServedSettings(max_retries=3, backoff=0.05))
+    backend = ServedBackend(url, ServedSettings(max_retries=3, backoff=0.05, mode="next_token"))
     with pytest.raises(ServerHTTPError) as info:
         backend.score("Forecast:", [" x"], [" calm"])
     assert info.value.status == 422 and "bad request" in info.value.body
@@ -280,6 +280,20 @@ def test_dequantized_server_matches_the_local_model_closely(server_f32, local_l2
     lp_srv, lp_loc = served.logits(contexts[:6]), local_l2d.logits(contexts[:6])
     assert np.all(lp_srv <= 0)
     np.testing.assert_allclose(lp_srv, lp_loc, atol=0.02)  # llama.cpp keeps its KV cache in float16
+
+
+@needs_llama
+def test_multi_token_candidates_are_chained(server_f32) -> None:  # type: ignore[no-untyped-def]
+    """Names of several tokens (llama-cpp-python has no usable echo): a next-token request per
+    candidate token prefix, summed, equals the local backend's multi-token score."""
+    names = ["calm", "strong gust", "north-easterly wind", "gust from the south"]
+    lib = ScenarioLibrary.from_dict({n: np.zeros((2, 4)) for n in names})
+    local = LanguageToDistribution(lib, ROBOT_TASK)
+    served = LanguageToDistribution(lib, ROBOT_TASK, model=server_f32.url)
+    assert served.backend.mode_for(served.candidates) == "chain"
+    assert served.backend._pieces(" north-easterly wind") == [" north", "-", "e", "aster", "ly", " wind"]
+    contexts = robot_contexts(5, seed=8)
+    np.testing.assert_allclose(served.logits(contexts), local.logits(contexts), atol=0.02)
 
 
 @needs_llama

@@ -14,12 +14,16 @@ candidates (``" " + name``), so the L2D's softmax and cache work unchanged. Two 
     one request per (prompt, candidate) on ``prompt + candidate`` with ``echo: true``: the
     server returns the log-probability of every prompt token, and the candidate's tokens are
     summed. Works for multi-token candidates, on servers that echo correctly.
+``chain``
+    multi-token candidates on servers without a usable ``echo``: ``next_token`` requests on
+    ``prompt``, ``prompt + t1``, ``prompt + t1 t2``, ... (the server's own tokens of the
+    candidate, from its tokenize endpoint), summed.
 
 Which mode a server gets (``mode="auto"``) is decided from what its ``/v1/models`` answer says
-it is (see ``docs/served.md``): llama-cpp-python and llama.cpp's own server use ``next_token``
-(llama.cpp has no ``echo``; llama-cpp-python's ``echo`` shifts the log-probabilities by one
-position for models without a BOS token, such as the bundled SmolLM2), vLLM and other servers
-``next_token`` when every candidate is one token of their tokenizer, else ``echo``.
+it is (see ``docs/served.md``): ``next_token`` when the server's tokenizer makes every candidate
+one token; otherwise ``echo`` on vLLM, and ``chain`` on llama-cpp-python and llama.cpp's own
+server (llama.cpp has no ``echo``; llama-cpp-python's shifts the log-probabilities by one
+position for models without a BOS token, such as the bundled SmolLM2).
 
 Failures are typed (:class:`ServerError` and subclasses, each with ``.url`` and ``.reason``),
 transient ones (connection reset, time-out, HTTP 502/503/504) are retried with exponential
@@ -180,7 +184,7 @@ class ServedSettings:
         max_top_logprobs: largest ``N`` asked for when a candidate is not among the first
             top-``N``; ``None`` picks per server (the vocabulary for llama.cpp-based servers,
             20 for vLLM's default ``--max-logprobs``, 5 for other OpenAI-compatible servers).
-        mode: ``"auto"``, ``"next_token"`` or ``"echo"`` (see the module docstring).
+        mode: ``"auto"``, ``"next_token"``, ``"echo"`` or ``"chain"`` (see the module docstring).
         server: ``"auto"`` (detected from ``/v1/models``) or one of ``"llama-cpp-python"``,
             ``"llama.cpp"``, ``"vllm"``, ``"openai"``.
         model_name: the ``model`` field of requests; ``None`` uses the first model the server
@@ -196,7 +200,7 @@ class ServedSettings:
     prompts_per_request: int | None = None
     top_logprobs: int = 20
     max_top_logprobs: int | None = None
-    mode: Literal["auto", "next_token", "echo"] = "auto"
+    mode: Literal["auto", "next_token", "echo", "chain"] = "auto"
     server: Literal["auto", "llama-cpp-python", "llama.cpp", "vllm", "openai"] = "auto"
     model_name: str | None = None
     api_key: str | None = field(default=None, repr=False)
@@ -216,8 +220,8 @@ class ServedSettings:
             v = getattr(self, name)
             if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < 1):
                 raise InvalidArgumentError(name, f"must be None or an int >= 1, got {v!r}")
-        if self.mode not in ("auto", "next_token", "echo"):
-            raise InvalidArgumentError("mode", f"must be 'auto', 'next_token' or 'echo', got {self.mode!r}")
+        if self.mode not in ("auto", "next_token", "echo", "chain"):
+            raise InvalidArgumentError("mode", f"must be 'auto', 'next_token', 'echo' or 'chain', got {self.mode!r}")
         if self.server != "auto" and self.server not in _KINDS:
             raise InvalidArgumentError("server", f"must be 'auto' or one of {list(_KINDS)}, got {self.server!r}")
 
@@ -485,6 +489,7 @@ class ServedBackend:
         self._adapter: str = ""
         self._generation = 0
         self._single: dict[tuple[str, ...], bool] = {}
+        self._piece_cache: dict[str, list[str]] = {}
         self._top_hint: dict[tuple[str, ...], int] = {}  # candidates -> N that covered them so far
         self.stats = {"requests": 0, "retried_top_n": 0}
 
@@ -570,33 +575,72 @@ class ServedBackend:
         return _CAPS[self.kind]
 
     def mode_for(self, candidates: Sequence[str]) -> str:
-        """The scoring mode used for these candidates (``"next_token"`` or ``"echo"``)."""
+        """The scoring mode used for these candidates: ``"next_token"``, ``"echo"``, or
+        ``"chain"`` (multi-token candidates on a server without a usable ``echo``: one
+        next-token request per candidate token prefix)."""
         if self.settings.mode != "auto":
             return self.settings.mode
         caps = self._caps()
-        if not caps.echo:
+        if self._all_single_tokens(tuple(candidates)):
             return "next_token"
-        single = self._all_single_tokens(tuple(candidates))
-        return "next_token" if single else "echo"
+        if caps.echo:
+            return "echo"
+        return "chain" if caps.tokenize is not None else "next_token"
 
     def _all_single_tokens(self, candidates: tuple[str, ...]) -> bool:
         """Whether the server's tokenizer makes each candidate one token (unknown: ``False``)."""
         known = self._single.get(candidates)
-        if known is not None:
-            return known
+        if known is None:
+            known = self._caps().tokenize is not None and all(len(self._pieces(c)) == 1 for c in candidates)
+            self._single[candidates] = known
+        return known
+
+    def _pieces(self, text: str) -> list[str]:
+        """The server's tokens of ``text`` (without special tokens), as text pieces that
+        concatenate to ``text``.
+
+        Raises:
+            ServerCapabilityError: the server has no tokenize endpoint, or its pieces do not
+                spell ``text`` (a candidate splitting inside a UTF-8 character).
+        """
+        cached = self._piece_cache.get(text)
+        if cached is not None:
+            return cached
         path = self._caps().tokenize
-        result = False
-        if path is not None and self.kind == "vllm":
-            counts = []
-            for c in candidates:
-                ans = self._http.call("POST", path, {"model": self.model_id, "prompt": c, "add_special_tokens": False})
-                toks = ans.get("tokens") if isinstance(ans, dict) else None
-                if not isinstance(toks, list):
-                    raise MalformedResponseError(self._http.url(path), "the tokenize answer has no 'tokens' list")
-                counts.append(len(toks))
-            result = all(n == 1 for n in counts)
-        self._single[candidates] = result
-        return result
+        url = self._http.url(path or "/tokenize")
+        if path is None:
+            raise ServerCapabilityError(url, f"a {self.kind} server has no tokenize endpoint")
+        pieces: list[str] = []
+        if self.kind == "llama.cpp":
+            ans = self._http.call("POST", path, {"content": text, "add_special": False, "with_pieces": True})
+            toks = ans.get("tokens") if isinstance(ans, dict) else None
+            if not isinstance(toks, list) or not all(
+                isinstance(t, dict) and isinstance(t.get("piece"), str) for t in toks
+            ):
+                raise MalformedResponseError(url, "the tokenize answer has no 'tokens' list of pieces")
+            pieces = [t["piece"] for t in toks]
+        elif self.kind == "llama-cpp-python":
+            ans = self._http.call("POST", path, {"input": text})
+            ids = ans.get("tokens") if isinstance(ans, dict) else None
+            if not isinstance(ids, list) or not all(isinstance(i, int) for i in ids):
+                raise MalformedResponseError(url, "the tokenize answer has no 'tokens' list of ids")
+            for i in ids:
+                d = self._http.call("POST", "/extras/detokenize", {"tokens": [i]})
+                if not isinstance(d, dict) or not isinstance(d.get("text"), str):
+                    raise MalformedResponseError(self._http.url("/extras/detokenize"), "no 'text' in the answer")
+                pieces.append(d["text"])
+        else:  # vLLM: ids only; a count is all that is needed to choose the mode
+            ans = self._http.call("POST", path, {"model": self.model_id, "prompt": text, "add_special_tokens": False})
+            ids = ans.get("tokens") if isinstance(ans, dict) else None
+            if not isinstance(ids, list):
+                raise MalformedResponseError(url, "the tokenize answer has no 'tokens' list")
+            pieces = [text] if len(ids) == 1 else [""] * len(ids)
+        if len(pieces) > 1 and "".join(pieces) != text and "".join(pieces[1:]) == text:
+            pieces = pieces[1:]  # a BOS token the tokenizer added
+        if self.kind != "vllm" and "".join(pieces) != text:
+            raise ServerCapabilityError(url, f"the server's tokens {pieces!r} do not spell {text!r}")
+        self._piece_cache[text] = pieces
+        return pieces
 
     def _completions(self, payload: dict[str, Any]) -> Any:
         self.stats["requests"] += 1
@@ -657,7 +701,7 @@ class ServedBackend:
                 raise CandidateMissingError(
                     url,
                     f"candidate {missing[0]!r} is not among the top {n_max} next tokens"
-                    " (is it more than one token? then use mode='echo' on a server that echoes)",
+                    " (is it more than one token? mode='auto' finds out where the server can tokenize)",
                     missing[0],
                 )
             if missing:
@@ -720,6 +764,28 @@ class ServedBackend:
 
         return [again(r) for r in sorted(rows)]
 
+    def _score_chain(self, prompts: list[str], candidates: Sequence[str]) -> NDArray[np.float64]:
+        """Multi-token candidates by next-token requests: ``log p(t1..tq | x) = Σ_k log p(t_k |
+        x + t1..t_{k-1})``, one request per prompt and distinct candidate prefix (shared by
+        candidates that start alike). The server tokenizes ``x + t1..t_{k-1}`` as text; with a
+        BPE tokenizer that splits before spaces and punctuation this gives the same tokens."""
+        pieces = {c: self._pieces(c) for c in candidates}
+        needed: dict[str, set[str]] = {}
+        for p in pieces.values():
+            for k, piece in enumerate(p):
+                needed.setdefault("".join(p[:k]), set()).add(piece)
+        tables: dict[str, tuple[list[str], NDArray[np.float64]]] = {}
+        for ext, nexts in needed.items():
+            order = sorted(nexts)
+            tables[ext] = (order, self._score_next_token([pr + ext for pr in prompts], order))
+        out = np.zeros((len(prompts), len(candidates)), dtype=np.float64)
+        for j, c in enumerate(candidates):
+            p = pieces[c]
+            for k, piece in enumerate(p):
+                order, lp = tables["".join(p[:k])]
+                out[:, j] += lp[:, order.index(piece)]
+        return out
+
     def _score_echo(self, prompts: list[str], candidates: Sequence[str]) -> NDArray[np.float64]:
         caps = self._caps()
         url = self._http.url("/v1/completions")
@@ -768,8 +834,11 @@ class ServedBackend:
             raise InvalidArgumentError("suffixes", "an empty prompt cannot be scored")
         if not prompts:
             return np.empty((0, len(candidates)), dtype=np.float64)
-        if self.mode_for(candidates) == "echo":
+        mode = self.mode_for(candidates)
+        if mode == "echo":
             out = self._score_echo(prompts, candidates)
+        elif mode == "chain":
+            out = self._score_chain(prompts, candidates)
         else:
             out = self._score_next_token(prompts, candidates)
         if not np.all(np.isfinite(out)):
