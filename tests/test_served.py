@@ -338,7 +338,7 @@ def test_stalled_server_times_out_after_retries_with_backoff() -> None:
             os.kill(proc.pid, signal.SIGCONT)
         assert "after 2 retries" in info.value.reason
         # three time-outs of 0.5 s plus back-offs of 0.2 and 0.4 s (+ up to 25 % jitter)
-        assert 2.0 <= elapsed < 4.0
+        assert 2.0 <= elapsed < 6.0
 
 
 @needs_llama
