@@ -251,3 +251,94 @@ def test_cli_no_lm_refuses_overwrite_and_leaves_no_stale_files(tmp_path) -> None
         assert not (out / f).exists(), f
     assert main(["energy", "--days", "4", "--no-lm", "--quiet", "--resume", "--out", str(out)]) == 2  # other config
     assert not list(out.glob(".*tmp*")) and not list(out.glob("*.tmp*"))  # atomic writes leave no temporaries
+
+
+# --------------------------------------------------------------------------------------------
+# Language-model rows on the closed loop (the real bundled model, tiny runs)
+# --------------------------------------------------------------------------------------------
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_learning_loop_pairs_do_not_depend_on_the_controller() -> None:
+    """Why one learning loop serves both instructmpc rows: a CE learning loop and a scenario
+    learning loop form exactly the same pairs (the pairs depend on context, probabilities and
+    the revealed PV/load, not on the battery's actions)."""
+    pytest.importorskip("pvlib")
+    from instructmpc.experiments.energy import EnergyConfig, Experiment, build_data
+
+    cfg = EnergyConfig(days=4, seed=2, dpo_threshold=10_000)
+    ex = Experiment(cfg, build_data(cfg))
+    joint = ex.make_l2d()
+    stored = []
+    costs = []
+    for kind in ("ce", "scenario"):
+        ctrl = ex.controller(kind)
+        loop = ex.learning_loop(joint, None, ctrl)
+        costs.append([ex.loop_day(loop, d, ctrl, learn=True).cost for d in ex.days])
+        stored.append({m: [(p.context, p.chosen, p.rejected, p.t) for p in ps] for m, ps in loop.stored_pairs().items()})
+        assert loop.rounds_done == 0 and loop.episodes == len(ex.days)
+    assert stored[0] == stored[1] and sum(len(v) for v in stored[0].values()) > 0
+    assert costs[0] != costs[1]  # the controllers did act differently
+    # each module's pairs rank its own component: weather pairs name weather classes only
+    assert {c for c, *_ in [(p[1],) for p in stored[0]["weather"]]} <= {"sunny", "cloudy", "rainy"}
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_cli_tiny_lm_run_is_killed_and_resumed(tmp_path) -> None:
+    """A real child process runs the LM experiment and is SIGKILLed once the closed-loop pass
+    has finished some days; --resume keeps those days verbatim and completes the run."""
+    pytest.importorskip("pvlib")
+    import csv
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from instructmpc.cli import main
+
+    out = tmp_path / "run"
+    args = ["energy", "--days", "6", "--dpo-threshold", "8", "--dpo-steps", "2", "--quiet", "--out", str(out)]
+    proc = subprocess.Popen([sys.executable, "-m", "instructmpc", *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env={**os.environ, "PYTHONWARNINGS": "ignore"})  # fmt: skip
+    journal = out / "lm_days.jsonl"
+    t0 = time.time()
+    try:
+        while time.time() - t0 < 600:
+            lines = journal.read_text().splitlines() if journal.exists() else []
+            if sum('"closed_loop"' in ln for ln in lines) >= 3 or proc.poll() is not None:
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None, "the child finished before it could be killed"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    before = [ln for ln in journal.read_bytes().split(b"\n") if ln.strip()]
+    kept = []
+    for ln in before:
+        try:
+            kept.append(json.loads(ln))
+        except json.JSONDecodeError:  # torn by the kill: dropped on resume
+            pass
+    assert sum(k["phase"] == "closed_loop" for k in kept) >= 3
+    assert main(args) == 2  # an existing run is not overwritten
+    assert main([*args, "--resume"]) == 0
+    after = [json.loads(ln) for ln in journal.read_text().splitlines() if ln.strip()]
+    assert after[: len(kept)] == kept  # finished days kept as they were
+    assert sorted((d["phase"], d["index"]) for d in after) == sorted(
+        (p, i) for p in ("zero_shot", "closed_loop") for i in range(6)
+    )
+    rows = list(csv.DictReader(open(out / "summary.csv")))
+    assert [r["method"] for r in rows] == [
+        "classic", "prior", "zero_shot", "instructmpc", "zero_shot_scenario", "instructmpc_scenario", "oracle",
+    ]  # fmt: skip
+    run = json.loads((out / "run.json").read_text())
+    assert run["resumed"] and run["lm"]["rounds_done"] >= 1 and sum(run["fallbacks"].values()) == 0
+    # rows of one pass share the model: before the first round instructmpc_scenario == zero_shot_scenario
+    first = after[[(d["phase"], d["index"]) for d in after].index(("closed_loop", 0))]
+    zs0 = after[[(d["phase"], d["index"]) for d in after].index(("zero_shot", 0))]
+    assert first["rounds"] == 0
+    assert first["results"]["instructmpc_scenario"]["cost"] == pytest.approx(zs0["results"]["zero_shot_scenario"]["cost"])
+    assert first["results"]["instructmpc"]["cost"] == pytest.approx(zs0["results"]["zero_shot"]["cost"])
+    assert (out / "loop" / "adapters").is_dir() and (out / "probabilities.npz").exists()

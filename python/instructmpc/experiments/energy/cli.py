@@ -204,6 +204,17 @@ def run_experiment(
     }
     if journal is not None:
         run["lm_day_seconds_total"] = float(sum(d.seconds for d in journal.days))
+    # every invocation's wall time (a resumed or re-reported run keeps the earlier ones)
+    prev: list[dict[str, Any]] = []
+    if resumed and (out / "run.json").exists():
+        import json
+
+        prev = list(json.loads((out / "run.json").read_text(encoding="utf-8")).get("invocations", []))
+    run["invocations"] = [
+        *prev,
+        {"resumed": resumed, "references": references, "interference": interference,
+         "seconds": run["total_seconds_this_invocation"], "parts": timings},
+    ]  # fmt: skip
     write_json(out / "run.json", run)
     return run
 

@@ -5,10 +5,11 @@ other. This measures it on the pairs the closed loop stored: starting each time 
 model, train on
 
 - the weather pairs only, the event pairs only,
-- both in the loop's order (weather, then event, as one round of :func:`run_round` does), and
-  the reverse order,
+- both, one module after the other (weather, then event: separate rounds on the shared adapter),
+- both in one interleaved round (:func:`~instructmpc.finetune.dpo.dpo_round_modules`, steps
+  round-robin over the modules with one optimizer: what the loop's round does),
 
-and score every module afterwards on the context texts (every third text of the training
+and score every module afterwards on the context texts (every sixth text of the training
 paraphrase families, and of the held-out families the loop never saw): top-1 accuracy of the
 weather module against the forecast sentence's class, of the event module against the event,
 and the mean probability of the right class.
@@ -34,7 +35,7 @@ CONDITIONS: dict[str, tuple[str, ...]] = {
     "weather_only": ("weather",),
     "event_only": ("event",),
     "weather_then_event": ("weather", "event"),
-    "event_then_weather": ("event", "weather"),
+    "interleaved": ("weather+event",),
 }
 
 
@@ -57,8 +58,8 @@ def measure_interference(
     joint: Any,
     run_dir: Path,
     *,
-    steps_factor: int = 2,
-    every: int = 3,
+    steps_factor: int = 1,
+    every: int = 6,
     show: bool = True,
     log: Callable[[str], None] = print,
 ) -> list[dict[str, Any]]:
@@ -76,7 +77,7 @@ def measure_interference(
     """
     from dataclasses import replace
 
-    from ...finetune.dpo import dpo_round
+    from ...finetune.dpo import dpo_round, dpo_round_modules
 
     pairs = {m: PreferenceStore(run_dir / f"pairs-{m}.jsonl").pairs() for m in ("weather", "event")}
     base = exp.dpo_settings()
@@ -94,7 +95,10 @@ def measure_interference(
         fresh = exp.make_l2d()
         t0 = time.perf_counter()
         for m in order:
-            if pairs[m]:
+            if m == "weather+event":
+                parts = [(fresh.modules[k], pairs[k]) for k in ("weather", "event") if pairs[k]]
+                dpo_round_modules(parts, settings, round_index=1)
+            elif pairs[m]:
                 dpo_round(fresh.modules[m], pairs[m], settings, round_index=1, pairs_in_store=len(pairs[m]))
         train_s = time.perf_counter() - t0
         fresh.clear_cache()
