@@ -74,7 +74,7 @@ class LanguageToDistribution:
             It applies to the base model only: once the backend's weights change (a DPO round,
             a loaded adapter), the scores are used as they are, since DPO learns the bias from
             the pairs and dividing the tuned model by its own content-free probabilities would
-            undo what it learned (measured on the robot: p(calm) at calm steps fell to 0.01).
+            undo what it learned (e.g. that "nothing to report" means calm).
     """
 
     def __init__(
