@@ -14,8 +14,14 @@ from instructmpc.errors import InvalidParameterError
 
 def _random_steps(rng: np.random.Generator, n: int):
     for _ in range(n):
-        yield (float(rng.choice([0.0, 1.0, rng.uniform()])), float(rng.choice([0.0, 1.0, rng.uniform()])),
-               float(rng.uniform(0, 0.4)), float(rng.uniform(0, 14)), float(rng.uniform(0, 12)), float(rng.uniform(0.2, 1.2)))
+        yield (
+            float(rng.choice([0.0, 1.0, rng.uniform()])),
+            float(rng.choice([0.0, 1.0, rng.uniform()])),
+            float(rng.uniform(0, 0.4)),
+            float(rng.uniform(0, 14)),
+            float(rng.uniform(0, 12)),
+            float(rng.uniform(0.2, 1.2)),
+        )
 
 
 def test_energy_bookkeeping_balances() -> None:
@@ -31,7 +37,9 @@ def test_energy_bookkeeping_balances() -> None:
         assert min(f.grid_charge, f.grid_serve, f.grid_deficit, f.spill, f.loss) >= 0
         assert f.grid_charge <= u * plant.params.max_grid_charge_kw + 1e-12
         assert f.grid_serve <= max(0.0, load - pv) + 1e-12
-        assert math.isclose(f.cost, price * (f.grid_charge + f.grid_serve + f.grid_deficit), rel_tol=1e-12, abs_tol=1e-15)
+        assert math.isclose(
+            f.cost, price * (f.grid_charge + f.grid_serve + f.grid_deficit), rel_tol=1e-12, abs_tol=1e-15
+        )
         hit["spill"] += f.spill > 1e-6
         hit["deficit"] += f.grid_deficit > 1e-6
         hit["full"] += x == 1.0
@@ -161,7 +169,9 @@ def test_scenarios_of_day_d_use_no_data_of_days_from_d_on(exp) -> None:
         per.pv[d:] = rng.uniform(0, 9, per.pv[d:].shape)
         per.load[d:] = rng.uniform(0, 9, per.load[d:].shape)
         per.weather[d:] = [str(rng.choice(["sunny", "cloudy", "rainy"])) for _ in range(len(per.weather) - d)]
-        per.events[d:] = [str(rng.choice(["normal", "deadline", "training", "event"])) for _ in range(len(per.events) - d)]
+        per.events[d:] = [
+            str(rng.choice(["normal", "deadline", "training", "event"])) for _ in range(len(per.events) - d)
+        ]
         after = ChronoScenarios(per, exp.config).module_day(d)
         for k in base:
             np.testing.assert_array_equal(after[k], base[k])
@@ -273,7 +283,9 @@ def test_learning_loop_pairs_do_not_depend_on_the_controller() -> None:
         ctrl = ex.controller(kind)
         loop = ex.learning_loop(joint, None, ctrl)
         costs.append([ex.loop_day(loop, d, ctrl, learn=True).cost for d in ex.days])
-        stored.append({m: [(p.context, p.chosen, p.rejected, p.t) for p in ps] for m, ps in loop.stored_pairs().items()})
+        stored.append(
+            {m: [(p.context, p.chosen, p.rejected, p.t) for p in ps] for m, ps in loop.stored_pairs().items()}
+        )
         assert loop.rounds_done == 0 and loop.episodes == len(ex.days)
     assert stored[0] == stored[1] and sum(len(v) for v in stored[0].values()) > 0
     assert costs[0] != costs[1]  # the controllers did act differently
@@ -339,6 +351,8 @@ def test_cli_tiny_lm_run_is_killed_and_resumed(tmp_path) -> None:
     first = after[[(d["phase"], d["index"]) for d in after].index(("closed_loop", 0))]
     zs0 = after[[(d["phase"], d["index"]) for d in after].index(("zero_shot", 0))]
     assert first["rounds"] == 0
-    assert first["results"]["instructmpc_scenario"]["cost"] == pytest.approx(zs0["results"]["zero_shot_scenario"]["cost"])
+    assert first["results"]["instructmpc_scenario"]["cost"] == pytest.approx(
+        zs0["results"]["zero_shot_scenario"]["cost"]
+    )
     assert first["results"]["instructmpc"]["cost"] == pytest.approx(zs0["results"]["zero_shot"]["cost"])
     assert (out / "loop" / "adapters").is_dir() and (out / "probabilities.npz").exists()

@@ -26,12 +26,12 @@ __all__ = [
     "EVENT_TASK",
     "FEW_SHOT_EVENT",
     "FEW_SHOT_WEATHER",
-    "WEATHER_TASK",
     "HELD_OUT_FAMILIES",
     "N_FAMILIES",
     "SCENARIO_NAMES",
     "TRAIN_FAMILIES",
     "WEATHER",
+    "WEATHER_TASK",
     "DayContext",
     "all_texts",
     "compose",
@@ -151,7 +151,7 @@ class DayContext:
     text: str
     family: int
     forecast_weather: str  # what the forecast says (may be wrong)
-    true_weather: str      # from the day's real clearness
+    true_weather: str  # from the day's real clearness
     event: str
 
     @property

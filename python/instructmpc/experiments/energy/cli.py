@@ -91,7 +91,9 @@ def prepare_out(out: Path, state: dict[str, Any], *, overwrite: bool, resume: bo
                 for k in set(old.get("config", {})) | set(state["config"])
                 if old.get("config", {}).get(k) != state["config"].get(k)
             )
-            raise OutputDirError("out", f"{out} holds a run with other settings ({', '.join(diff + cfg)}); use --overwrite")
+            raise OutputDirError(
+                "out", f"{out} holds a run with other settings ({', '.join(diff + cfg)}); use --overwrite"
+            )
         return True
     if present and not overwrite:
         raise OutputDirError(
@@ -306,7 +308,9 @@ def register(subparsers: Any) -> None:
     )
     p.add_argument("--days", type=int, default=500, help="experiment days, in calendar order (default 500)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--model", default=None, help="local Hugging Face checkpoint or .gguf (default: bundled SmolLM2-135M)")
+    p.add_argument(
+        "--model", default=None, help="local Hugging Face checkpoint or .gguf (default: bundled SmolLM2-135M)"
+    )
     p.add_argument("--dpo-threshold", type=int, default=None,
                    help=f"new pairs per DPO round, rounds repeat (default {EnergyConfig.dpo_threshold})")  # fmt: skip
     p.add_argument("--dpo-steps", type=int, default=None,
@@ -316,8 +320,11 @@ def register(subparsers: Any) -> None:
     p.add_argument("--references", action="store_true",
                    help="also the one-hot 'perfect reader' references (" + ", ".join(REFERENCES)
                    + "; both controllers) -> references.csv")  # fmt: skip
-    p.add_argument("--interference", action="store_true",
-                   help="after the run, measure the interference between the two modules' DPO -> interference.csv")
+    p.add_argument(
+        "--interference",
+        action="store_true",
+        help="after the run, measure the interference between the two modules' DPO -> interference.csv",
+    )
     p.add_argument("--out", default="results/energy", help="output directory")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
     p.add_argument("--resume", action="store_true", help="continue the (killed) run in --out")

@@ -95,13 +95,17 @@ class EnergyConfig:
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise InvalidArgumentError(name, f"must be a positive int, got {v!r}")
         if self.horizon > 2 * HOURS - 1:
-            raise InvalidArgumentError("horizon", f"must be at most {2 * HOURS - 1} (today and tomorrow), got {self.horizon}")
+            raise InvalidArgumentError(
+                "horizon", f"must be at most {2 * HOURS - 1} (today and tomorrow), got {self.horizon}"
+            )
         if not 0.0 <= self.soc0 <= 1.0:
             raise InvalidArgumentError("soc0", f"must lie in [0, 1], got {self.soc0}")
         if self.grid_serve_rule not in ("mean", "max"):
             raise InvalidArgumentError("grid_serve_rule", f"must be 'mean' or 'max', got {self.grid_serve_rule!r}")
         if self.pair_rule not in ("hardest", "best_vs_rest", "all"):
-            raise InvalidArgumentError("pair_rule", f"must be 'hardest', 'best_vs_rest' or 'all', got {self.pair_rule!r}")
+            raise InvalidArgumentError(
+                "pair_rule", f"must be 'hardest', 'best_vs_rest' or 'all', got {self.pair_rule!r}"
+            )
         if not isinstance(self.burn_in_days, int) or self.burn_in_days < 1:
             raise InvalidArgumentError("burn_in_days", f"must be an int >= 1, got {self.burn_in_days!r}")
 

@@ -68,7 +68,9 @@ class BatteryController:
     def prices_at(self, t: int) -> NDArray[np.float64]:
         """``(h,)`` prices of hours ``t .. t + h - 1``."""
         if t < 0 or t + self.horizon > len(self.prices):
-            raise InvalidArgumentError("forecast", f"step t = {t} is past the price schedule ({len(self.prices)} hours)")
+            raise InvalidArgumentError(
+                "forecast", f"step t = {t} is past the price schedule ({len(self.prices)} hours)"
+            )
         return self.prices[t : t + self.horizon]
 
     def _check(self, forecast: Forecast) -> None:

@@ -52,7 +52,7 @@ from .controllers import BatteryController, CertaintyEquivalentBattery, Scenario
 from .data import ChronoScenarios, EnergyData
 from .simulate import DayResult, fixed_forecast_policy, simulate_day
 
-__all__ = ["Experiment", "LmDay", "PREFETCH_DAYS", "REFERENCES"]
+__all__ = ["PREFETCH_DAYS", "REFERENCES", "Experiment", "LmDay"]
 
 #: Days whose contexts are scored in one batch ahead of use (the model does not change between
 #: rounds; after a round the cache is dropped and the next days are scored again).
