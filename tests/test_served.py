@@ -415,3 +415,39 @@ def test_adapter_without_a_managed_server_is_refused(server, tmp_path) -> None: 
     with pytest.warns(AdapterFallbackWarning, match="scoring locally"):
         assert push_adapter(l2d, adapter, hf) == "local"
     assert l2d.backend is hf
+
+
+@needs_llama
+def test_the_loop_fine_tunes_a_served_l2d_through_a_local_copy(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """im.InstructMPC with a served L2D and a local train_backend: the round trains locally, the
+    adapter reaches the (restarted) server, and the served scores follow the tuned local model."""
+    import instructmpc as im
+    from instructmpc.l2d.hf import HFCausalLMBackend
+    from instructmpc.serve_model import LlamaServerProcess, ServeSettings
+
+    A, B = np.array([[1.0, 0.5], [0.0, 1.0]]), np.array([[0.0], [0.5]])
+    mpc = im.LqMpc(A, B, np.diag([1.0, 0.1]), np.array([[0.1]]), horizon=3)
+    kick = np.array([[0, 1.0], [0, 0], [0, 0]])
+    scen = {"calm": np.zeros((3, 2)), "push": kick, "pull": -kick}
+    rng = np.random.default_rng(0)
+    with LlamaServerProcess(ServeSettings(port=0, threads=2, dequantize=True)) as proc:
+        served = LanguageToDistribution(
+            scen, "Forecast of the force on a cart", model=ServedBackend(proc.url, process=proc)
+        )
+        local = HFCausalLMBackend(None)
+        loop = im.InstructMPC(mpc, served, tmp_path / "run", threshold=24, rounds=1, train_backend=local,
+                              dpo=im.DpoSettings(max_steps=6, batch_size=8))  # fmt: skip
+        x = np.zeros(2)
+        for t in range(40):
+            s = "calm" if t % 4 else str(rng.choice(["push", "pull"]))
+            text = {"calm": "all quiet.", "push": "a push hits the cart now.", "pull": "a pull hits the cart now."}[s]
+            u = loop.act(x, f"Log {t}: {text}")
+            w = np.array([0.0, {"calm": 0.0, "push": 1.0, "pull": -1.0}[s]])
+            x = A @ x + B @ u + w
+            loop.observe(w)
+        loop.end_episode()
+        assert loop.rounds_done == 1
+        assert isinstance(served.backend, ServedBackend)  # the server took the adapter
+        probe = ["Log 99: a push hits the cart now.", "Log 98: all quiet."]
+        tuned_local = LanguageToDistribution(scen, "Forecast of the force on a cart", model=local)
+        np.testing.assert_allclose(served.probabilities(probe), tuned_local.probabilities(probe), atol=5e-3)

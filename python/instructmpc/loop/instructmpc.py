@@ -88,6 +88,11 @@ class InstructMPC:
         replay: a round trains on the ``replay`` most recent pairs (``None``: the whole store).
         episode_length: steps per episode, if known: forecasts are then truncated to the steps
             left (the controller ignores disturbances past the episode's end).
+        train_backend: for an L2D that scores with a served model (``model="http://..."``): a
+            local backend of the same model (e.g. ``HFCausalLMBackend(path)``) that the DPO
+            rounds train; each new adapter is then put on the server, or, where the server
+            cannot take it, scoring moves to the local tuned model (with a warning). Without it a
+            served L2D runs zero-shot (a warning says so).
     """
 
     def __init__(
@@ -106,6 +111,7 @@ class InstructMPC:
         balance: bool = False,
         replay: int | None = None,
         episode_length: int | None = None,
+        train_backend: Any = None,
     ) -> None:
         from .._core import LqMpc
 
@@ -166,6 +172,17 @@ class InstructMPC:
             replay,
         )
         self.episode_length = episode_length
+        self._served = _is_served(first.backend)
+        self.train_backend = train_backend
+        if train_backend is not None and not hasattr(train_backend, "model"):
+            raise InvalidArgumentError("train_backend", "must be a local backend with a model (e.g. HFCausalLMBackend)")
+        if self._served and self.learning and train_backend is None:
+            warnings.warn(
+                "the L2D scores with a served model and no train_backend was given: no DPO rounds "
+                "(pass train_backend=HFCausalLMBackend(<the same model>) to fine-tune)",
+                TrainingFailedWarning,
+                stacklevel=2,
+            )
         settings = {
             "threshold": threshold, "rounds": rounds, "training": training, "pair_rule": pair_rule,
             "pairs_per_step": pairs_per_step, "balance": self.balance, "replay": replay,
@@ -429,8 +446,42 @@ class InstructMPC:
         return out
 
     # -- rounds -----------------------------------------------------------------------------
+    def _training_modules(self) -> dict[str, Any]:
+        """The modules DPO trains: the live ones, or views on ``train_backend`` (served L2D)."""
+        if not self._served:
+            return self._modules
+        import copy
+        from collections import OrderedDict
+
+        out = {}
+        for name, m in self._modules.items():
+            view = copy.copy(m)
+            view.backend = self.train_backend
+            view._cache = OrderedDict()
+            out[name] = view
+        return out
+
+    def _install_adapter(self, path: Path) -> None:
+        """Put a finished round's adapter where scoring happens (the live model, or the server)."""
+        from ..finetune.dpo import load_adapter
+
+        if not self._served:
+            load_adapter(next(iter(self._modules.values())).backend, path)
+            return
+        from ..l2d.served import push_adapter
+
+        load_adapter(self.train_backend, path)  # the local copy holds the tuned weights
+        first = next(iter(self._modules.values()))
+        where = push_adapter(first, path, self.train_backend)
+        if where == "local":  # the server cannot take it: every module scores locally from now on
+            for m in self._modules.values():
+                m.backend = self.train_backend
+            if self._joint is not None:
+                self._joint.backend = self.train_backend
+            self._served = False
+
     def _due(self) -> bool:
-        if not self.learning or self._trainer.busy:
+        if not self.learning or self._trainer.busy or (self._served and self.train_backend is None):
             return False
         done = self.rounds_done
         if self.max_rounds is not None and done >= self.max_rounds:
@@ -448,10 +499,10 @@ class InstructMPC:
             "adapter_dir": None if self._run is None else self._run.adapter_dir(r),
         }  # fmt: skip
         if self.training == "background":
-            self._trainer.start(self._modules, self._stores, self.dpo, **kw)
+            self._trainer.start(self._training_modules(), self._stores, self.dpo, **kw)
             return
         try:
-            res = run_round(self._modules, self._stores, self.dpo, **kw)
+            res = run_round(self._training_modules(), self._stores, self.dpo, **kw)
         except (KeyboardInterrupt, SystemExit, MemoryError):
             raise
         except InvalidArgumentError:
@@ -459,7 +510,7 @@ class InstructMPC:
         except Exception as exc:  # a failed round must not stop control; the pairs stay stored
             self._round_failed(exc)
             return
-        self._round_done(res, swap=False)
+        self._round_done(res, swap=self._served)
 
     def _round_failed(self, exc: BaseException) -> None:
         self._failed_at = self.pairs
@@ -476,9 +527,7 @@ class InstructMPC:
                 {"round": res.round_index, "pairs_in_store": self.pairs, "seconds": res.seconds, "metrics": res.metrics}
             )
         if swap and res.adapter is not None:
-            from ..finetune.dpo import load_adapter
-
-            load_adapter(next(iter(self._modules.values())).backend, res.adapter)
+            self._install_adapter(res.adapter)
             self.stats["adapter_swaps"] += 1
         for m in self._modules.values():
             m.clear_cache()
@@ -499,9 +548,15 @@ class InstructMPC:
         rounds = self._run.rounds()
         if not rounds:
             return
-        from ..finetune.dpo import load_adapter
-
-        load_adapter(next(iter(self._modules.values())).backend, self._run.adapter_dir(len(rounds)))
+        if self._served and self.train_backend is None:
+            warnings.warn(
+                f"{self._run.path} holds {len(rounds)} DPO round(s) but the served L2D has no train_backend: "
+                "scoring with the server's model as it is",
+                TrainingFailedWarning,
+                stacklevel=3,
+            )
+            return
+        self._install_adapter(self._run.adapter_dir(len(rounds)))
         for m in self._modules.values():
             m.clear_cache()
 
@@ -547,6 +602,13 @@ class InstructMPC:
         if not np.all(np.isfinite(a)):
             raise LoopInputError(name, "contains NaN or infinity")
         return a
+
+
+def _is_served(backend: Any) -> bool:
+    """Whether ``backend`` scores on an inference server (no model in this process)."""
+    from ..l2d.served import ServedBackend
+
+    return isinstance(backend, ServedBackend)
 
 
 def first_module_max_chars(modules: Mapping[str, LanguageToDistribution]) -> int:

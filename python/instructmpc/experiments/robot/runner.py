@@ -173,8 +173,18 @@ class RobotExperiment:
                 pairs_per_step=cfg.pairs_per_step,
                 balance=cfg.balance,
                 episode_length=cfg.T,
+                train_backend=self._train_backend(),
             )
         return self._loop
+
+    def _train_backend(self) -> Any:
+        """With a served model (``--model http://...``), DPO trains a local copy of the bundled
+        model (the server must serve the bundled model: ``instructmpc serve-model``)."""
+        if not (isinstance(self.config.model, str) and self.config.model.startswith(("http://", "https://"))):
+            return None
+        from ...l2d.hf import HFCausalLMBackend
+
+        return HFCausalLMBackend(None, batch_size=self.config.batch_size)
 
     # -- episodes ---------------------------------------------------------------------------
     def episode(
