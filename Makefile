@@ -1,5 +1,5 @@
-# Two commands: `make demo` (the main job) and `make test` (every test); `make lint` runs the
-# static checks. Each creates .venv on first use and reuses it while pyproject.toml and
+# Two commands: `make demo` (the main job) and `make test` (the static checks of `make lint`, then
+# every test). Each creates .venv on first use and reuses it while pyproject.toml and
 # constraints.txt are unchanged; the Rust extension is rebuilt (release, abi3) and reinstalled
 # each time, which is quick when nothing changed.
 SHELL := /bin/bash
@@ -49,7 +49,8 @@ build: venv
 	$(PIP) install -q --no-deps --force-reinstall dist/instructmpc-*.whl
 
 # The robot-tracking experiment end to end (classic, zero_shot, instructmpc with DPO, oracle;
-# bundled SmolLM2-135M): rewrites results/robot/ (~5-8 min here). docs/results-robot.md is the
+# bundled SmolLM2-135M): rewrites results/robot/ (22 min here with the machine shared; see
+# docs/results-robot.md). docs/results-robot.md is the
 # write-up of a committed run; nothing regenerates it.
 demo: build
 	$(PY) -m instructmpc robot --overwrite
@@ -71,7 +72,7 @@ rust-test:
 py-test: build
 	$(PY) -m pytest -q
 
-test: build rust-test browser server
+test: lint rust-test browser server
 	$(PY) -m pytest -q
 
 # Debian's headless chromium + chromedriver for the console's browser test (tests/test_console_browser.py).

@@ -3,6 +3,7 @@ closed loop (no language model)."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -243,12 +244,15 @@ def test_cli_no_lm_refuses_overwrite_and_leaves_no_stale_files(tmp_path) -> None
 
     out = tmp_path / "run"
     assert main(["energy", "--days", "3", "--no-lm", "--quiet", "--references", "--out", str(out)]) == 0
-    rows = list(csv.DictReader(open(out / "summary.csv")))
+    rows = list(csv.DictReader((out / "summary.csv").read_text().splitlines()))
     assert [r["method"] for r in rows] == ["classic", "prior", "oracle"]
     assert list(rows[0]) == ["method", "days", "total_cost", "reduction_pct"] and rows[0]["reduction_pct"] == "0.0"
     for f in ("daily_costs.csv", "daily_costs.png", "cumulative_savings.png", "run.json", "references.csv"):
         assert (out / f).exists(), f
-    refs = {r["reference"]: float(r["total_cost"]) for r in csv.DictReader(open(out / "references.csv"))}
+    refs = {
+        r["reference"]: float(r["total_cost"])
+        for r in csv.DictReader((out / "references.csv").read_text().splitlines())
+    }
     assert refs["reader_true_ce"] == pytest.approx(refs["reader_true_scenario"], rel=1e-6)
     # an earlier LM run's files, then a --no-lm run into the same directory
     (out / "lm_days.jsonl").write_text("{}\n")
@@ -329,10 +333,8 @@ def test_cli_tiny_lm_run_is_killed_and_resumed(tmp_path) -> None:
     before = [ln for ln in journal.read_bytes().split(b"\n") if ln.strip()]
     kept = []
     for ln in before:
-        try:
+        with contextlib.suppress(json.JSONDecodeError):  # a line torn by the kill is dropped on resume
             kept.append(json.loads(ln))
-        except json.JSONDecodeError:  # torn by the kill: dropped on resume
-            pass
     assert sum(k["phase"] == "closed_loop" for k in kept) >= 3
     assert main(args) == 2  # an existing run is not overwritten
     assert main([*args, "--resume"]) == 0
@@ -341,7 +343,7 @@ def test_cli_tiny_lm_run_is_killed_and_resumed(tmp_path) -> None:
     assert sorted((d["phase"], d["index"]) for d in after) == sorted(
         (p, i) for p in ("zero_shot", "closed_loop") for i in range(6)
     )
-    rows = list(csv.DictReader(open(out / "summary.csv")))
+    rows = list(csv.DictReader((out / "summary.csv").read_text().splitlines()))
     assert [r["method"] for r in rows] == [
         "classic", "prior", "zero_shot", "instructmpc", "zero_shot_scenario", "instructmpc_scenario", "oracle",
     ]  # fmt: skip

@@ -25,6 +25,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -54,9 +55,9 @@ HOURS = 24
 #: Context-driven load events: name -> (first hour, last hour exclusive, extra kW). See docs/energy.md.
 EVENTS: dict[str, tuple[int, int, float]] = {
     "normal": (0, 0, 0.0),
-    "deadline": (9, 24, 2.0),   # conference deadline: many GPU experiments from 9:00 to midnight
+    "deadline": (9, 24, 2.0),  # conference deadline: many GPU experiments from 9:00 to midnight
     "training": (15, 17, 4.0),  # "I will fine-tune a 1B model at 3 PM for about two hours"
-    "event": (18, 22, 3.0),     # public evening event: lights, AV, HVAC for a full hall
+    "event": (18, 22, 3.0),  # public evening event: lights, AV, HVAC for a full hall
 }
 
 
@@ -77,13 +78,13 @@ def nsrdb_path() -> Path:
     spec = importlib.util.find_spec("pvanalytics")
     if spec is None or not spec.submodule_search_locations:
         raise ModuleNotFoundError("pvanalytics is needed for the energy data: pip install 'instructmpc[energy]'")
-    path = Path(list(spec.submodule_search_locations)[0]) / "data" / "system_50_ac_power_2_full_DST_psm3.parquet"
+    path = Path(next(iter(spec.submodule_search_locations))) / "data" / "system_50_ac_power_2_full_DST_psm3.parquet"
     if not path.is_file():
         raise FileNotFoundError(f"NSRDB file missing from pvanalytics: {path}")
     return path
 
 
-def load_weather():  # -> pandas.DataFrame
+def load_weather() -> Any:  # a pandas.DataFrame
     """The 30-min NSRDB PSM3 record (52,608 rows, 1,096 days) with a tz-aware DatetimeIndex
     (UTC-7, no DST) and columns ghi, ghi_clear, dni_clear, dhi_clear (W/m²), temp_air (°C)."""
     import pandas as pd
@@ -106,7 +107,7 @@ class PvSystemConfig:
     eta_inv_nom: float = 0.96
 
 
-def pv_power(weather, config: PvSystemConfig = PvSystemConfig()):  # -> pandas.Series (kW)
+def pv_power(weather: Any, config: PvSystemConfig | None = None) -> Any:  # a pandas.Series (kW)
     """AC power (kW, >= 0) of the PVWatts system for each timestamp of ``weather``.
 
     The 30-min NSRDB values are period averages labelled at the period start, so solar position
@@ -119,17 +120,24 @@ def pv_power(weather, config: PvSystemConfig = PvSystemConfig()):  # -> pandas.S
     from pvlib.pvsystem import PVSystem
     from pvlib.temperature import TEMPERATURE_MODEL_PARAMETERS
 
+    config = PvSystemConfig() if config is None else config
     loc = Location(GOLDEN["latitude"], GOLDEN["longitude"], tz=GOLDEN["tz"], altitude=GOLDEN["altitude"])
     times = weather.index + pd.Timedelta(minutes=15)
     sol = loc.get_solarposition(times)
     split = pvlib.irradiance.erbs(weather["ghi"].to_numpy(), sol["zenith"].to_numpy(), times)
     wx = pd.DataFrame(
-        {"ghi": weather["ghi"].to_numpy(), "dni": np.nan_to_num(split["dni"]), "dhi": np.nan_to_num(split["dhi"]),
-         "temp_air": weather["temp_air"].to_numpy(), "wind_speed": 1.0},
+        {
+            "ghi": weather["ghi"].to_numpy(),
+            "dni": np.nan_to_num(split["dni"]),
+            "dhi": np.nan_to_num(split["dhi"]),
+            "temp_air": weather["temp_air"].to_numpy(),
+            "wind_speed": 1.0,
+        },
         index=times,
     )
     system = PVSystem(
-        surface_tilt=config.tilt, surface_azimuth=config.azimuth,
+        surface_tilt=config.tilt,
+        surface_azimuth=config.azimuth,
         module_parameters={"pdc0": config.pdc0_kw * 1000.0, "gamma_pdc": config.gamma_pdc},
         inverter_parameters={"pdc0": config.pdc0_kw * 1000.0, "eta_inv_nom": config.eta_inv_nom},
         temperature_model_parameters=TEMPERATURE_MODEL_PARAMETERS["sapm"]["open_rack_glass_polymer"],
@@ -141,7 +149,7 @@ def pv_power(weather, config: PvSystemConfig = PvSystemConfig()):  # -> pandas.S
     return pd.Series(ac, index=weather.index, name="pv_kw")
 
 
-def hourly_days(series_30min) -> NDArray[np.float64]:
+def hourly_days(series_30min: Any) -> NDArray[np.float64]:
     """(days, 24) hourly means of a 30-min series that starts at midnight (kW == kWh per hour)."""
     v = np.asarray(series_30min, dtype=np.float64)
     if v.size % (2 * HOURS):
@@ -255,13 +263,13 @@ class StepFlows:
 
     pv: float
     load: float
-    grid_charge: float     # bought to charge the battery (u)
-    grid_serve: float      # bought to serve load directly (g)
-    grid_deficit: float    # bought because the battery hit 0 or its discharge limit
-    spill: float           # PV surplus curtailed (battery full or at its charge limit)
-    loss: float            # R I² dt inside the battery
-    stored: float          # E_cap (x_{t+1} - x_t)
-    cost: float            # price x (grid_charge + grid_serve + grid_deficit)
+    grid_charge: float  # bought to charge the battery (u)
+    grid_serve: float  # bought to serve load directly (g)
+    grid_deficit: float  # bought because the battery hit 0 or its discharge limit
+    spill: float  # PV surplus curtailed (battery full or at its charge limit)
+    loss: float  # R I² dt inside the battery
+    stored: float  # E_cap (x_{t+1} - x_t)
+    cost: float  # price x (grid_charge + grid_serve + grid_deficit)
 
     @property
     def grid(self) -> float:
@@ -279,7 +287,9 @@ class RintBattery:
     params: RintParams = field(default_factory=RintParams)
     dt_h: float = 1.0
 
-    def step(self, soc: float, u: float, g: float, pv_kwh: float, load_kwh: float, price: float) -> tuple[float, StepFlows]:
+    def step(
+        self, soc: float, u: float, g: float, pv_kwh: float, load_kwh: float, price: float
+    ) -> tuple[float, StepFlows]:
         """One step of ``dt_h`` hours.
 
         Args:

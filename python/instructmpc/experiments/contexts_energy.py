@@ -47,7 +47,8 @@ N_FAMILIES = 5
 HELD_OUT_FAMILIES: frozenset[int] = frozenset({3, 4})
 #: Families the experiment's days are written in; the held-out ones never reach the closed loop.
 TRAIN_FAMILIES: tuple[int, ...] = tuple(f for f in range(N_FAMILIES) if f not in HELD_OUT_FAMILIES)
-#: Clearness-index thresholds (daily GHI / clear-sky GHI): >= 0.8 sunny, >= 0.5 cloudy, else rainy (overcast, rain or snow).
+#: Clearness-index thresholds (daily GHI / clear-sky GHI): >= 0.8 sunny, >= 0.5 cloudy, else rainy
+#: (overcast, rain or snow).
 CLEARNESS_THRESHOLDS = (0.8, 0.5)
 
 #: Task lines of the two L2D modules (weather -> PV scenarios, news -> load scenarios). Kept

@@ -10,6 +10,7 @@ run directory ``loop/`` resumes its pairs, rounds and adapter).
 from __future__ import annotations
 
 import argparse
+import itertools
 import shutil
 import sys
 import time
@@ -248,7 +249,7 @@ def _write_lm_outputs(out: Path, exp: Experiment, zs: dict[int, Any], cl: dict[i
     edges = np.linspace(0, n, 5).astype(int)
     rows = []
     for name, pw, pe in (("zero_shot", pz_w, pz_e), ("closed_loop", pc_w, pc_e)):
-        for a, b in [(0, n), *zip(edges[:-1], edges[1:], strict=True)]:
+        for a, b in [(0, n), *itertools.pairwise(edges)]:
             if b <= a:
                 continue
             s = slice(a, b)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
 import json
 from collections.abc import Sequence
 from pathlib import Path
@@ -86,7 +87,7 @@ def breakdown_rows(
     right = [i for i, d in enumerate(days) if data.contexts[d].forecast_weather == data.weather[d]]
     groups += [("forecast right", right), ("forecast wrong", sorted(set(range(len(days))) - set(right)))]
     edges = np.linspace(0, len(days), n_blocks + 1).astype(int)
-    groups += [(f"days {a}-{b - 1}", list(range(a, b))) for a, b in zip(edges[:-1], edges[1:], strict=True) if b > a]
+    groups += [(f"days {a}-{b - 1}", list(range(a, b))) for a, b in itertools.pairwise(edges) if b > a]
     return [[g, len(idx)] + [round(sum(results[m][i].cost for i in idx), 2) for m in order] for g, idx in groups]
 
 
