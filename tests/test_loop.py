@@ -203,6 +203,8 @@ def test_another_scenario_set_or_prompt_on_the_same_run_dir_is_an_error(tmp_path
     from instructmpc.loop import RunDirMismatchError
 
     im.InstructMPC(mpc, l2d, tmp_path / "r")
+    same = im.LanguageToDistribution({**SCEN, "calm": -SCEN["calm"]}, TASK, l2d.backend)  # -0.0 is 0.0
+    im.InstructMPC(mpc, same, tmp_path / "r")
     other = im.LanguageToDistribution({**SCEN, "pull": -2 * SCEN["push"]}, TASK, l2d.backend)
     with pytest.raises(RunDirMismatchError, match="trajectories"):
         im.InstructMPC(mpc, other, tmp_path / "r")
@@ -370,4 +372,5 @@ def test_the_docs_example_runs(tmp_path) -> None:  # type: ignore[no-untyped-def
                          timeout=300, check=False,
                          env={**os.environ, "INSTRUCTMPC_TORCH_THREADS": "1"})  # fmt: skip
     assert res.returncode == 0, res.stderr[-3000:]
-    assert "rounds 1" in res.stdout, res.stdout
+    pairs, rounds = (int(v) for v in res.stdout.split()[1::2])
+    assert 1 <= rounds <= pairs // 30, res.stdout  # a round every 30 new pairs

@@ -38,7 +38,7 @@ _FORMAT = "instructmpc.loop/1"
 
 
 def _hash(a: Any) -> str:
-    arr = np.ascontiguousarray(np.round(np.asarray(a, dtype=np.float64), 12))
+    arr = np.ascontiguousarray(np.round(np.asarray(a, dtype=np.float64), 12) + 0.0)  # + 0.0: -0.0 is 0.0
     return hashlib.sha256(arr.tobytes() + str(arr.shape).encode()).hexdigest()[:16]
 
 
