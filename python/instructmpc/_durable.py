@@ -10,7 +10,7 @@ from typing import IO, Any
 
 import numpy as np
 
-__all__ = ["atomic_savez", "atomic_write", "atomic_write_text", "fsync_dir", "fsync_tree"]
+__all__ = ["atomic_savez", "atomic_write", "atomic_write_text", "fsync_dir", "fsync_tree", "publish", "temp_sibling"]
 
 
 def fsync_dir(path: str | os.PathLike[str]) -> None:
@@ -34,21 +34,35 @@ def fsync_tree(root: str | os.PathLike[str]) -> None:
     fsync_dir(root)
 
 
+def temp_sibling(path: str | os.PathLike[str]) -> Path:
+    """A temporary name beside ``path`` (same folder, so the final rename is atomic)."""
+    p = Path(path)
+    return p.with_name(f".{p.name}.tmp-{os.getpid()}")
+
+
+def publish(tmp: str | os.PathLike[str], path: str | os.PathLike[str]) -> Path:
+    """Move a fully written temporary file into place: fsync it, rename it over ``path``
+    atomically, fsync the folder. For writers that need a file name rather than a handle."""
+    with open(tmp, "rb") as fh:
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    fsync_dir(Path(path).parent)
+    return Path(path)
+
+
 def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], Any]) -> Path:
     """Replace ``path`` atomically with what ``write`` writes to the binary file it is given."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp = temp_sibling(path)
     try:
         with open(tmp, "wb") as fh:
             write(fh)
             fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        publish(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
-    fsync_dir(path.parent)
     return path
 
 

@@ -26,6 +26,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import IO, Any
 
+from ._durable import publish, temp_sibling
 from .l2d.errors import InvalidArgumentError
 
 __all__ = ["LlamaServerProcess", "ServeSettings", "dequantized_gguf", "free_port", "register", "server_command"]
@@ -122,7 +123,7 @@ def dequantized_gguf(src: str | os.PathLike[str], dst: str | os.PathLike[str] | 
     if out.is_file():
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    tmp = temp_sibling(out)
     try:
         reader = GGUFReader(str(src))
         arch = str(reader.fields["general.architecture"].contents())
@@ -144,9 +145,7 @@ def dequantized_gguf(src: str | os.PathLike[str], dst: str | os.PathLike[str] | 
         writer.write_kv_data_to_file()
         writer.write_tensors_to_file()
         writer.close()
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, out)
+        publish(tmp, out)
     except ModelLoadError:
         raise
     except Exception as exc:  # gguf raises KeyError/ValueError/NotImplementedError for odd files

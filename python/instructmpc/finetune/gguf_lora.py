@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .._durable import fsync_dir
+from .._durable import publish, temp_sibling
 from ..l2d.errors import ModelLoadError
 
 __all__ = ["SUPPORTED_ARCHITECTURES", "base_hparams", "convert_lora_to_gguf"]
@@ -175,7 +175,7 @@ def convert_lora_to_gguf(
 
     out = Path(out_path) if out_path is not None else src / "adapter.gguf"
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    tmp = temp_sibling(out)
     try:
         writer = GGUFWriter(str(tmp), arch)
         writer.add_type(GGUFType.ADAPTER)
@@ -198,13 +198,10 @@ def convert_lora_to_gguf(
         writer.write_kv_data_to_file()
         writer.write_tensors_to_file()
         writer.close()
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, out)
+        publish(tmp, out)
     finally:
         if tmp.exists():
             tmp.unlink()
-    fsync_dir(out.parent)
     return out
 
 
