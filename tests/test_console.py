@@ -338,8 +338,10 @@ def test_learning_state_and_control_during_a_background_round(console: Console) 
         console.post("/api/radar", {"enabled": False})
     # an instruction turns the relay off and takes over
     console.post("/api/radar", {"enabled": True})
-    console.post("/api/instruction", {"text": "Weather radar: no gusts nearby."})
-    s = wait_for(console.state, lambda x: x["context"] == "Weather radar: no gusts nearby.", timeout=20)
+    # (a text the radar never sends: a radar step with the same text would pass the wait below)
+    text = "Operator: calm air here for the next minute."
+    console.post("/api/instruction", {"text": text})
+    s = wait_for(console.state, lambda x: x["context"] == text, timeout=20)
     assert s["radar_enabled"] is False and s["context_source"] == "operator"
 
 
