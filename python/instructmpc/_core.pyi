@@ -1,5 +1,6 @@
 """Type stubs of the Rust extension ``instructmpc._core``."""
 
+from collections.abc import Sequence
 from typing import final
 
 import numpy as np
@@ -248,6 +249,25 @@ class TheoryCore:
         ``η_t = D/(G√(2(2k−1)(t+1)))``, D = 2 radius, G = grad_bound, on E episodes:
         w (E, T, n), phi (E, T, p), theta0 (p, k, n). Keys: 'w_hat' (E, T, k, n),
         'losses' (E, T), 'grad_norms' (E, T), 'theta_final' (E, p, k, n)."""
+    def online_chained(
+        self,
+        loss: str,
+        w: ArrayLike,
+        phi: ArrayLike,
+        episode_lengths: Sequence[int],
+        theta0: ArrayLike,
+        radius: float,
+        grad_bound: float,
+    ) -> dict[str, NDArray[np.float64]]:
+        """Delayed projected OGD on episodes played one after another: w (S, n), phi (S, p),
+        episode_lengths (ints >= 1 summing to S), theta0 (p, k, n). Windows are cut at each
+        episode's end (``h_s = min(k, end_e − s)``), ``η_τ = D/(G√(2(2k−1)(τ+1)))`` in global
+        τ. Keys: 'w_hat' (S, k, n), 'losses' (S,), 'grad_norms' (S,), 'theta_final' (p, k, n)."""
+    def loss_grad_prediction(
+        self, loss: str, w_window: ArrayLike, w_hat: ArrayLike
+    ) -> tuple[float, NDArray[np.float64]]:
+        """``(L, ∇_ŵ L)`` of one window with respect to the predictions: w_window and w_hat
+        (h, n) with 1 <= h <= k; the gradient has shape (h, n)."""
     def tailored_loss_discrepancy(self, w: ArrayLike, phi_norms: ArrayLike) -> NDArray[np.float64]:
         """(T,) exact ``LD_t = ‖∇L_t − ∇ψ_t'Hψ_t‖`` of the tailored loss (θ-independent) for
         w (T, n) and phi_norms (T,) = ‖φ_t‖."""

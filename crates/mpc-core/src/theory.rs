@@ -330,39 +330,120 @@ impl LqMpc {
         radius: f64,
         grad_bound: f64,
     ) -> OnlineRun {
+        // One episode is the chain of one; `steps` may be 0 here (checked inputs only).
+        self.chained_unchecked(kind, w, phi, p, &[steps], theta0, radius, grad_bound)
+    }
+
+    /// Runs the delayed, projected online gradient method of Theorem 1 on a sequence of
+    /// episodes played one after another (global time τ = 0..S−1, S = Σ lengths). Episode e
+    /// covers `[start_e, end_e)`; the window of step s is cut at its episode's end,
+    /// `h_s = min(k, end_e(s) − s)` (predictions beyond are zero). After `w_τ` is revealed,
+    /// `θ_{τ+1} = Π(θ_τ − η_τ l_{τ−k+1})` with `l_s = ∇L_s(θ_s)` on the truncated window
+    /// (complete by τ = s + k − 1 because `s + h_s − 1 ≤ s + k − 1`), zero for s < 0, and
+    /// `η_τ = D / (G √(2(2k−1)(τ+1)))` in GLOBAL τ: the step size does not restart at an
+    /// episode start, so the chain is one Theorem 1 run of length S.
+    /// With one episode this is `online_delayed_ogd` exactly (the same code path).
+    /// Layouts: w (S x n), phi (S x p), theta0 (p x k x n).
+    #[allow(clippy::too_many_arguments)]
+    pub fn online_delayed_ogd_chained(
+        &self,
+        kind: LossKind,
+        w: &[f64],
+        phi: &[f64],
+        p: usize,
+        episode_lengths: &[usize],
+        theta0: &[f64],
+        radius: f64,
+        grad_bound: f64,
+    ) -> Result<OnlineRun> {
+        if episode_lengths.is_empty() {
+            return Err(MpcError::param("episode_lengths", "must list at least one episode"));
+        }
+        let mut steps: usize = 0;
+        for (e, &len) in episode_lengths.iter().enumerate() {
+            if len == 0 {
+                return Err(MpcError::param(
+                    "episode_lengths",
+                    format!("every episode must have >= 1 step, episode {e} has 0"),
+                ));
+            }
+            steps = steps
+                .checked_add(len)
+                .ok_or_else(|| MpcError::param("episode_lengths", "the total number of steps overflows"))?;
+        }
+        let n = self.n;
+        if w.len() != steps.saturating_mul(n) {
+            return Err(MpcError::shape(
+                "w",
+                format!(
+                    "expected {steps}x{n} values (steps = sum of episode_lengths = {steps}), got {}",
+                    w.len()
+                ),
+            ));
+        }
+        self.check_online(w, phi, p, steps, theta0, radius, grad_bound)?;
+        Ok(self.chained_unchecked(kind, w, phi, p, episode_lengths, theta0, radius, grad_bound))
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn chained_unchecked(
+        &self,
+        kind: LossKind,
+        w: &[f64],
+        phi: &[f64],
+        p: usize,
+        episode_lengths: &[usize],
+        theta0: &[f64],
+        radius: f64,
+        grad_bound: f64,
+    ) -> OnlineRun {
         let (n, k) = (self.n, self.horizon);
         let kn = k * n;
+        let steps: usize = episode_lengths.iter().sum();
+        // ends[s] = end (exclusive, global) of the episode holding step s
+        let mut ends = Vec::with_capacity(steps);
+        let mut start = 0;
+        for &len in episode_lengths {
+            ends.extend(std::iter::repeat_n(start + len, len));
+            start += len;
+        }
+        let horizon_at = |s: usize| k.min(ends[s] - s);
         let diameter = 2.0 * radius;
         let mut theta = theta0.to_vec();
         let mut w_hat = vec![0.0; steps * kn];
         let mut losses = vec![f64::NAN; steps];
         let mut grad_norms = vec![f64::NAN; steps];
+        let mut done = vec![false; steps];
         let mut gw = vec![0.0; kn];
         let mut scratch = vec![0.0; 3 * n];
         let eta_scale = diameter / (grad_bound * (2.0 * (2.0 * k as f64 - 1.0)).sqrt());
         for t in 0..steps {
-            let h = k.min(steps - t);
+            let h = horizon_at(t);
             self.predict_into(&phi[t * p..(t + 1) * p], &theta, h, &mut w_hat[t * kn..(t + 1) * kn]);
-            // w_t is now revealed: the window of s = t − k + 1 is complete.
+            // w_t is now revealed: the window of s = t − k + 1 (h_s ≤ k rows) is complete.
             if t + 1 >= k {
                 let s = t + 1 - k;
+                let hs = horizon_at(s);
+                let m = hs * n;
                 let loss = self.window_loss_grad(
                     kind,
-                    &w[s * n..(s + k) * n],
-                    &w_hat[s * kn..(s + 1) * kn],
-                    k,
+                    &w[s * n..(s + hs) * n],
+                    &w_hat[s * kn..s * kn + m],
+                    hs,
                     &mut gw,
                     &mut scratch,
                 );
                 let phis = &phi[s * p..(s + 1) * p];
                 losses[s] = loss;
-                grad_norms[s] = norm(phis) * norm(&gw);
+                grad_norms[s] = norm(phis) * norm(&gw[..m]);
+                done[s] = true;
                 let eta = eta_scale / ((t + 1) as f64).sqrt();
                 for (i, &f) in phis.iter().enumerate() {
                     if f == 0.0 {
                         continue;
                     }
-                    for (th, g) in theta[i * kn..(i + 1) * kn].iter_mut().zip(&gw) {
+                    // rows j ≥ h_s of the gradient are zero
+                    for (th, g) in theta[i * kn..i * kn + m].iter_mut().zip(&gw[..m]) {
                         *th -= eta * f * g;
                     }
                 }
@@ -373,12 +454,12 @@ impl LqMpc {
                 }
             }
         }
-        // Losses of the last k − 1 windows (never used by an update; truncated horizon).
+        // Losses of the last k − 1 windows of the chain (never used by an update).
         for s in 0..steps {
-            if !losses[s].is_nan() {
+            if done[s] {
                 continue;
             }
-            let h = k.min(steps - s);
+            let h = horizon_at(s);
             let loss = self.window_loss_grad(
                 kind,
                 &w[s * n..(s + h) * n],
@@ -396,6 +477,43 @@ impl LqMpc {
             grad_norms,
             theta_final: theta,
         }
+    }
+
+    /// Loss and its gradient with respect to explicit predictions for one window:
+    /// `w_window`, `w_hat` both h x n (1 ≤ h ≤ k). Returns `(L, ∇_ŵ L)` (h x n); with
+    /// `ŵ = Θ φ` the θ-gradient is `φ ⊗ ∇_ŵ L`.
+    pub fn loss_grad_prediction(
+        &self,
+        kind: LossKind,
+        w_window: &[f64],
+        h: usize,
+        w_hat: &[f64],
+    ) -> Result<(f64, Vec<f64>)> {
+        let (n, k) = (self.n, self.horizon);
+        if h == 0 || h > k {
+            return Err(MpcError::shape(
+                "w_window",
+                format!("must have 1..={k} rows (the horizon), got {h}"),
+            ));
+        }
+        if w_window.len() != h * n {
+            return Err(MpcError::shape(
+                "w_window",
+                format!("expected {h}x{n} values, got {}", w_window.len()),
+            ));
+        }
+        if w_hat.len() != h * n {
+            return Err(MpcError::shape(
+                "w_hat",
+                format!("expected {h}x{n} values (the rows of w_window), got {}", w_hat.len()),
+            ));
+        }
+        check_finite("w_window", w_window)?;
+        check_finite("w_hat", w_hat)?;
+        let mut grad = vec![0.0; h * n];
+        let mut scratch = vec![0.0; 3 * n];
+        let loss = self.window_loss_grad(kind, w_window, w_hat, h, &mut grad, &mut scratch);
+        Ok((loss, grad))
     }
 
     /// `online_delayed_ogd` on E independent episodes in parallel (rayon; `threads` as in
@@ -637,6 +755,110 @@ mod tests {
             let last = &thetas[steps];
             assert!(last.iter().zip(&run.theta_final).all(|(a, b)| (a - b).abs() <= 1e-13));
         }
+    }
+
+    #[test]
+    fn chained_with_one_episode_is_the_single_episode_run_bit_for_bit() {
+        let k = 4;
+        let mpc = robot(k as i64);
+        let (steps, p, n) = (37, 3, 4);
+        let w: Vec<f64> = noise(steps * n, 31).iter().map(|v| 4.0 * v).collect();
+        let phi = noise(steps * p, 32);
+        let theta0: Vec<f64> = noise(p * k * n, 33).iter().map(|v| 0.01 * v).collect();
+        for kind in [LossKind::Tailored, LossKind::Mse, LossKind::Mae] {
+            let single = mpc
+                .online_delayed_ogd(kind, &w, &phi, p, steps, &theta0, 0.3, 2.0)
+                .unwrap();
+            let chained = mpc
+                .online_delayed_ogd_chained(kind, &w, &phi, p, &[steps], &theta0, 0.3, 2.0)
+                .unwrap();
+            // PartialEq on f64 vectors: exact equality, not a tolerance
+            assert_eq!(single, chained, "{kind:?}");
+        }
+    }
+
+    #[test]
+    fn chained_equals_naive_loop_with_truncated_windows() {
+        // θ history kept explicitly; windows cut at each episode's end; η in global time.
+        let k = 4;
+        let mpc = robot(k as i64);
+        let (p, n) = (2, 4);
+        let lengths = [7usize, 2, 12, 9];
+        let steps: usize = lengths.iter().sum();
+        let w: Vec<f64> = noise(steps * n, 41).iter().map(|v| 3.0 * v).collect();
+        let phi: Vec<f64> = noise(steps * p, 42).iter().map(|v| v.abs()).collect();
+        let mut ends = vec![];
+        let mut st = 0;
+        for &l in &lengths {
+            ends.extend(vec![st + l; l]);
+            st += l;
+        }
+        let (radius, gb) = (0.4, 2.0);
+        for kind in [LossKind::Tailored, LossKind::Mse, LossKind::Mae] {
+            let run = mpc
+                .online_delayed_ogd_chained(kind, &w, &phi, p, &lengths, &vec![0.0; p * k * n], radius, gb)
+                .unwrap();
+            let mut thetas = vec![vec![0.0; p * k * n]];
+            for t in 0..steps {
+                let mut th = thetas[t].clone();
+                if t + 1 >= k {
+                    let s = t + 1 - k;
+                    let hs = k.min(ends[s] - s);
+                    let (_, g) = mpc
+                        .loss_grad_theta(kind, &w[s * n..(s + hs) * n], hs, &phi[s * p..(s + 1) * p], &thetas[s])
+                        .unwrap();
+                    let eta = 2.0 * radius / (gb * (2.0 * (2.0 * k as f64 - 1.0) * (t + 1) as f64).sqrt());
+                    th.iter_mut().zip(&g).for_each(|(a, b)| *a -= eta * b);
+                    let nr = norm(&th);
+                    if nr > radius {
+                        th.iter_mut().for_each(|a| *a *= radius / nr);
+                    }
+                }
+                thetas.push(th);
+            }
+            for t in 0..steps {
+                let h = k.min(ends[t] - t);
+                let mut wh = vec![0.0; k * n];
+                mpc.predict_into(&phi[t * p..(t + 1) * p], &thetas[t], h, &mut wh);
+                for (i, &v) in wh.iter().enumerate() {
+                    assert!((v - run.w_hat[t * k * n + i]).abs() <= 1e-13, "{kind:?} t={t} i={i}");
+                }
+                let (l, g) = mpc
+                    .loss_grad_theta(kind, &w[t * n..(t + h) * n], h, &phi[t * p..(t + 1) * p], &thetas[t])
+                    .unwrap();
+                assert!((l - run.losses[t]).abs() <= 1e-12 * (1.0 + l.abs()), "{kind:?} t={t}");
+                assert!((norm(&g) - run.grad_norms[t]).abs() <= 1e-12 * (1.0 + norm(&g)));
+            }
+            let last = &thetas[steps];
+            assert!(last.iter().zip(&run.theta_final).all(|(a, b)| (a - b).abs() <= 1e-13));
+        }
+    }
+
+    #[test]
+    fn chained_rejects_bad_episode_lengths() {
+        let k = 3;
+        let mpc = robot(k as i64);
+        let (steps, p, n) = (10, 2, 4);
+        let w = noise(steps * n, 51);
+        let phi = vec![1.0; steps * p];
+        let th0 = vec![0.0; p * k * n];
+        let run = |lengths: &[usize]| {
+            mpc.online_delayed_ogd_chained(LossKind::Tailored, &w, &phi, p, lengths, &th0, 1.0, 1.0)
+        };
+        assert!(matches!(run(&[]), Err(MpcError::InvalidParameter { .. })));
+        assert!(matches!(run(&[5, 0, 5]), Err(MpcError::InvalidParameter { .. })));
+        assert!(matches!(run(&[usize::MAX, 2]), Err(MpcError::InvalidParameter { .. })));
+        assert!(matches!(run(&[4, 5]), Err(MpcError::Shape { .. })));
+        assert!(run(&[4, 6]).is_ok());
+        let (l, g) = mpc
+            .loss_grad_prediction(LossKind::Tailored, &w[..2 * n], 2, &vec![0.0; 2 * n])
+            .unwrap();
+        assert!((l - mpc.tailored_window_loss(&w[..2 * n], &vec![0.0; 2 * n], 2).unwrap()).abs() <= 1e-12);
+        assert_eq!(g.len(), 2 * n);
+        assert!(matches!(
+            mpc.loss_grad_prediction(LossKind::Mse, &w[..2 * n], 2, &vec![0.0; n]),
+            Err(MpcError::Shape { .. })
+        ));
     }
 
     #[test]

@@ -34,6 +34,26 @@ fn loss_kind(name: &Bound<'_, PyAny>) -> PyResult<LossKind> {
     LossKind::parse(&name).map_err(PyErr::from)
 }
 
+/// `episode_lengths`: an iterable of integers >= 1 (Python ints or numpy integers).
+fn lengths_arg(obj: &Bound<'_, PyAny>) -> PyResult<Vec<usize>> {
+    let bad = |msg: String| PyErr::from(MpcError::param("episode_lengths", msg));
+    if obj.is_instance_of::<pyo3::types::PyString>() {
+        return Err(bad("must be a sequence of integers, got a str".into()));
+    }
+    let iter = obj
+        .try_iter()
+        .map_err(|_| bad("must be a sequence of integers".into()))?;
+    let mut out = Vec::new();
+    for (e, item) in iter.enumerate() {
+        let v = int_arg(&item?, "episode_lengths")?;
+        if v < 1 {
+            return Err(bad(format!("every episode must have >= 1 step, episode {e} has {v}")));
+        }
+        out.push(usize::try_from(v).map_err(|_| bad(format!("episode {e}: {v} does not fit in usize")))?);
+    }
+    Ok(out)
+}
+
 /// The theory-mode kernels (Theorem 1 / Corollary 1) over a closed-form LQ MPC.
 ///
 /// ``TheoryCore.from_mpc(mpc)`` shares an existing :class:`LqMpc` (no second DARE solve);
@@ -241,6 +261,116 @@ impl TheoryCore {
         out.set_item("grad_norms", mat2(py, norms, episodes, steps))?;
         out.set_item("theta_final", arrd(py, finals, &[episodes, p, k, n]))?;
         Ok(out)
+    }
+
+    /// Delayed projected online gradient descent on episodes played one after another
+    /// (Theorem 1 on the chain, global time τ = 0..S−1 with S = Σ episode_lengths).
+    ///
+    /// Episode e covers global steps ``[start_e, end_e)``; the window of step s is cut at its
+    /// episode's end, ``h_s = min(k, end_e − s)`` (predictions beyond are zero, the loss and
+    /// gradient use the h_s revealed rows). After ``w_τ`` is revealed,
+    /// ``θ_{τ+1} = Π(θ_τ − η_τ ∇L_{τ−k+1}(θ_{τ−k+1}))`` with
+    /// ``η_τ = D/(G√(2(2k−1)(τ+1)))`` in GLOBAL τ (no restart at an episode start). With one
+    /// episode this equals ``online_batch`` on that episode exactly.
+    ///
+    /// Args:
+    ///     loss: "tailored", "mse" or "mae".
+    ///     w: (S, n) disturbances of all episodes, concatenated in play order.
+    ///     phi: (S, p) context features, same order.
+    ///     episode_lengths: sequence of ints >= 1 summing to S.
+    ///     theta0: (p, k, n) start, inside the Frobenius ball of ``radius`` (D = 2 radius).
+    ///     radius: ball radius (> 0). grad_bound: G (> 0), the gradient-norm bound.
+    ///
+    /// Returns:
+    ///     dict with 'w_hat' (S, k, n), 'losses' (S,), 'grad_norms' (S,),
+    ///     'theta_final' (p, k, n); the last k − 1 losses of the chain are never applied.
+    ///
+    /// Raises:
+    ///     ShapeError, NonFiniteError: bad arrays, or lengths that do not sum to S (ShapeError
+    ///     on w). InvalidParameterError: bad loss, radius, grad_bound, theta0 outside the
+    ///     ball, an empty list, a non-integer or a length < 1 in episode_lengths.
+    #[allow(clippy::too_many_arguments)]
+    fn online_chained<'py>(
+        &self,
+        py: Python<'py>,
+        loss: &Bound<'py, PyAny>,
+        w: &Bound<'py, PyAny>,
+        phi: &Bound<'py, PyAny>,
+        episode_lengths: &Bound<'py, PyAny>,
+        theta0: &Bound<'py, PyAny>,
+        radius: &Bound<'py, PyAny>,
+        grad_bound: &Bound<'py, PyAny>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let (n, k) = (self.inner.n(), self.inner.horizon());
+        let kind = loss_kind(loss)?;
+        let radius = float_arg(radius, "radius")?;
+        let grad_bound = float_arg(grad_bound, "grad_bound")?;
+        let lengths = lengths_arg(episode_lengths)?;
+        let w = Input::new(w, "w", 2)?;
+        w.expect(
+            "w",
+            &[(None, "S, the total number of steps"), (Some(n), "state dimension n")],
+        )?;
+        let steps = w.shape[0];
+        let ph = Input::new(phi, "phi", 2)?;
+        ph.expect("phi", &[(Some(steps), "S, axis 0 of w"), (None, "features p")])?;
+        let p = ph.shape[1];
+        let th = Input::new(theta0, "theta0", 3)?;
+        th.expect(
+            "theta0",
+            &[
+                (Some(p), "features p, axis 1 of phi"),
+                (Some(k), "the horizon k"),
+                (Some(n), "state dimension n"),
+            ],
+        )?;
+        let (wd, pd, td) = (w.data(), ph.data(), th.data());
+        let run = detached(py, || {
+            self.inner
+                .online_delayed_ogd_chained(kind, &wd, &pd, p, &lengths, &td, radius, grad_bound)
+        })?;
+        let out = PyDict::new(py);
+        out.set_item("w_hat", arrd(py, run.w_hat, &[steps, k, n]))?;
+        out.set_item("losses", vec1(py, run.losses))?;
+        out.set_item("grad_norms", vec1(py, run.grad_norms))?;
+        out.set_item("theta_final", arrd(py, run.theta_final, &[p, k, n]))?;
+        Ok(out)
+    }
+
+    /// Loss and gradient ``(L, ∇_ŵ L)`` of one window with respect to explicit predictions.
+    ///
+    /// Args:
+    ///     loss: "tailored" (ψ̂'Hψ̂), "mse" or "mae".
+    ///     w_window: (h, n) revealed disturbances, 1 <= h <= k.
+    ///     w_hat: (h, n) the predictions of those steps.
+    ///
+    /// Returns:
+    ///     (loss value, gradient of shape (h, n)); for ``ŵ = Θ φ`` the θ-gradient is
+    ///     ``φ ⊗ ∇_ŵ L``.
+    ///
+    /// Raises:
+    ///     ShapeError: shapes that do not match. NonFiniteError: NaN or inf in an input.
+    ///     InvalidParameterError: unknown loss name.
+    fn loss_grad_prediction<'py>(
+        &self,
+        py: Python<'py>,
+        loss: &Bound<'py, PyAny>,
+        w_window: &Bound<'py, PyAny>,
+        w_hat: &Bound<'py, PyAny>,
+    ) -> PyResult<(f64, Bound<'py, PyArray2<f64>>)> {
+        let n = self.inner.n();
+        let kind = loss_kind(loss)?;
+        let ww = Input::new(w_window, "w_window", 2)?;
+        ww.expect("w_window", &[(None, "h <= k"), (Some(n), "state dimension n")])?;
+        let h = ww.shape[0];
+        let wh = Input::new(w_hat, "w_hat", 2)?;
+        wh.expect(
+            "w_hat",
+            &[(Some(h), "h, the rows of w_window"), (Some(n), "state dimension n")],
+        )?;
+        let (wd, whd) = (ww.data(), wh.data());
+        let (l, g) = detached(py, || self.inner.loss_grad_prediction(kind, &wd, h, &whd))?;
+        Ok((l, mat2(py, g, h, n)))
     }
 
     /// Exact per-step loss discrepancy of the tailored loss, ``LD_t = ‖∇L_t − ∇ψ_t'Hψ_t‖``
