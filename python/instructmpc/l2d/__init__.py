@@ -14,12 +14,14 @@ from .errors import (
     ScoringError,
     ScoringFallbackWarning,
 )
+from .features import LanguageFeatures
 from .scenarios import ScenarioLibrary
 
 __all__ = [
     "HFCausalLMBackend",
     "InvalidArgumentError",
     "L2DError",
+    "LanguageFeatures",
     "LanguageToDistribution",
     "ModelLoadError",
     "ScenarioError",

@@ -14,7 +14,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .backend import ScoringBackend
-from .errors import InvalidArgumentError, ScoringFallbackWarning
+from .errors import InvalidArgumentError, ScoringError, ScoringFallbackWarning
 from .scenarios import ScenarioLibrary, as_trajectories
 
 __all__ = ["LanguageToDistribution", "sanitize_context"]
@@ -135,10 +135,12 @@ class LanguageToDistribution:
 
             self.backend = HFCausalLMBackend(model, batch_size=batch_size)
         self._cache: OrderedDict[tuple[int, str], NDArray[np.float64]] = OrderedDict()
+        # (backend version, context) -> (d_model,) final hidden state; views share it too
+        self._hidden_cache: OrderedDict[tuple[int, str], NDArray[np.float64]] = OrderedDict()
         # calibration is for the base model: the weights this L2D was built on
         self._base_version = int(getattr(self.backend, "version", 0))
         self._last_good: NDArray[np.float64] | None = None
-        self.stats = {"scored": 0, "cache_hits": 0, "fallbacks": 0}
+        self.stats = {"scored": 0, "cache_hits": 0, "fallbacks": 0, "hidden_computed": 0, "hidden_cache_hits": 0}
 
     # -- prompt ---------------------------------------------------------------------------
     _QUERY_HEAD = "Given the current context:"
@@ -184,8 +186,10 @@ class LanguageToDistribution:
         return int(self.trajectories.shape[2])
 
     def clear_cache(self) -> None:
-        """Forget cached probabilities (done automatically when the backend's version changes)."""
+        """Forget cached probabilities and hidden states (done automatically when the backend's
+        version changes)."""
         self._cache.clear()
+        self._hidden_cache.clear()
 
     def _prior(self) -> NDArray[np.float64]:
         if self.fallback == "last_good" and self._last_good is not None:
@@ -309,6 +313,54 @@ class LanguageToDistribution:
             q /= q.sum(axis=1, keepdims=True)
             self._cf_logp = (version, np.log(np.maximum(q.mean(axis=0), 1e-300)))
         return self._cf_logp[1]
+
+    def hidden_states(self, contexts: Sequence[str]) -> NDArray[np.float64]:
+        """The model's final hidden state at the end of each context's prompt (the frozen
+        language-model features of an affine head).
+
+        Args:
+            contexts: ``B`` strings, sanitized as in :meth:`probabilities`; the prompt is the
+                same (:meth:`prompt`).
+
+        Returns:
+            ``(B, d_model)`` float64, cached per ``(backend version, context)`` (``cache_size``).
+
+        Raises:
+            InvalidArgumentError: the backend gives no hidden states (``argument="model"``).
+            ScoringError: the backend failed; there is no prior to fall back to for features.
+        """
+        fn = getattr(self.backend, "hidden_states", None)
+        if not callable(fn):
+            raise InvalidArgumentError(
+                "model",
+                f"the backend {type(self.backend).__name__} gives no hidden states "
+                "(a local Hugging Face model is needed for language-model features)",
+            )
+        ctx = self._check_contexts(contexts)
+        version = int(getattr(self.backend, "version", 0))
+        rows: dict[str, NDArray[np.float64]] = {}
+        for c in ctx:
+            hit = self._hidden_cache.get((version, c)) if self.cache_size else None
+            if hit is not None:
+                self._hidden_cache.move_to_end((version, c))
+                rows[c] = hit
+                self.stats["hidden_cache_hits"] += 1
+        todo = [c for c in dict.fromkeys(ctx) if c not in rows]
+        if todo:
+            h = np.asarray(fn(self.prefix, [self._query(c) for c in todo]), dtype=np.float64)
+            if h.ndim != 2 or h.shape[0] != len(todo) or not np.all(np.isfinite(h)):
+                raise ScoringError(f"the backend returned an invalid hidden-state array of shape {h.shape}")
+            self.stats["hidden_computed"] += len(todo)
+            for c, row in zip(todo, h, strict=True):
+                row.setflags(write=False)  # cached rows are shared: never handed out writable
+                rows[c] = row
+                if self.cache_size:
+                    self._hidden_cache[(version, c)] = row
+                    if len(self._hidden_cache) > self.cache_size:
+                        self._hidden_cache.popitem(last=False)
+        if not ctx:  # (0, d_model): the backend knows d_model
+            return np.asarray(fn(self.prefix, []), dtype=np.float64)
+        return np.stack([rows[c] for c in ctx])
 
     def prefetch(self, contexts: Sequence[str]) -> None:
         """Score (and cache) the distinct contexts in batches, ahead of step-by-step use."""

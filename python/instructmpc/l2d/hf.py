@@ -240,6 +240,7 @@ class HFCausalLMBackend:
         self._prefix_key: tuple[int, str] | None = None
         self._prefix_kv: list[tuple[Any, Any]] = []
         self._prefix_logits: Any = None
+        self._prefix_hidden: Any = None  # final hidden state at the prefix's last token
         self._prefix_len = 0
         self._cand_cache: dict[str, list[int]] = {}
         self._warned_suffixes: set[str] = set()
@@ -259,6 +260,7 @@ class HFCausalLMBackend:
         self._prefix_key = None
         self._prefix_kv = []
         self._prefix_logits = None
+        self._prefix_hidden = None
 
     def encode(self, text: str) -> list[int]:
         """Token ids of ``text`` without special tokens (what DPO training sees, too)."""
@@ -304,12 +306,14 @@ class HFCausalLMBackend:
         ids = self.encode(prefix)
         self._prefix_kv = []
         self._prefix_logits = None
+        self._prefix_hidden = None
         if ids:
             with torch.inference_mode():
-                out = self.model(input_ids=torch.tensor([ids]), use_cache=True)
+                out = self.model(input_ids=torch.tensor([ids]), use_cache=True, output_hidden_states=True)
             cache = getattr(out, "cache", None) or out.past_key_values
             self._prefix_kv = [(k.detach(), v.detach()) for k, v in _layer_kv(cache)]
             self._prefix_logits = out.logits[0, -1].detach().float()
+            self._prefix_hidden = out.hidden_states[-1][0, -1].detach().float()
         self._prefix_len = len(ids)
         self._prefix_key = key
 
@@ -331,6 +335,21 @@ class HFCausalLMBackend:
         """
         import torch
 
+        out = self.model(**self._batch_kwargs(seqs), logits_to_keep=keep)
+        return torch.log_softmax(out.logits[:, -keep:].float(), dim=-1)
+
+    def _last_hidden(self, seqs: list[list[int]]) -> Any:
+        """``(B, d_model)`` float32 final hidden state (after the final norm: what the LM head
+        reads) at the last token of each sequence, batched as in :meth:`_last_logprobs`."""
+        # transformers ties hidden_states[-1] to last_hidden_state (post-norm) for Llama
+        out = self.model(**self._batch_kwargs(seqs), logits_to_keep=1, output_hidden_states=True)
+        return out.hidden_states[-1][:, -1].float()
+
+    def _batch_kwargs(self, seqs: list[list[int]]) -> dict[str, Any]:
+        """Forward kwargs for ``seqs`` left-padded after the cached prefix (ids, mask, position
+        ids continuing the prefix, the prefix KV cache expanded to the batch)."""
+        import torch
+
         b = len(seqs)
         width = max(len(s) for s in seqs)
         ids = torch.full((b, width), self._pad_id, dtype=torch.long)
@@ -347,13 +366,11 @@ class HFCausalLMBackend:
             "attention_mask": mask,
             "position_ids": pos,
             "use_cache": self._prefix_len > 0,
-            "logits_to_keep": keep,
         }
         cache = self._cache_for(b)
         if cache is not None:
             kwargs[self._cache_kw] = cache
-        out = self.model(**kwargs)
-        return torch.log_softmax(out.logits[:, -keep:].float(), dim=-1)
+        return kwargs
 
     def score(self, prefix: str, suffixes: Sequence[str], candidates: Sequence[str]) -> NDArray[np.float64]:
         """See :meth:`ScoringBackend.score`. Returns ``(B, S)`` log-probabilities."""
@@ -404,4 +421,52 @@ class HFCausalLMBackend:
             raise ScoringError(f"{type(exc).__name__}: {exc}") from exc
         if not np.all(np.isfinite(out)):
             raise ScoringError("the model returned non-finite log-probabilities")
+        return out
+
+    def hidden_states(self, prefix: str, suffixes: Sequence[str]) -> NDArray[np.float64]:
+        """The model's final hidden state at the last token of each prompt ``prefix + suffix``.
+
+        Batched like :meth:`score` (prefix KV cache reuse, left padding, suffixes cut by
+        :meth:`encode_suffix`); an empty suffix gives the prefix's last position.
+
+        Args:
+            prefix: text shared by every prompt.
+            suffixes: ``B`` prompt endings.
+
+        Returns:
+            ``(B, d_model)`` float64: the last element of ``output_hidden_states`` (after the
+            final norm, the vector the LM head reads), unitless.
+
+        Raises:
+            InvalidArgumentError: an empty prompt (empty prefix and suffix).
+            ScoringError: the forward pass failed or returned non-finite values.
+        """
+        import torch
+
+        d = int(self.model.config.hidden_size)
+        out = np.empty((len(suffixes), d), dtype=np.float64)
+        if len(suffixes) == 0:
+            return out
+        encoded = [self.encode_suffix(s) for s in suffixes]  # outside the try: see score
+        try:
+            self._ensure_prefix(prefix)
+            with torch.inference_mode():
+                for start in range(0, len(suffixes), self.batch_size):
+                    enc = encoded[start : start + self.batch_size]
+                    if self._prefix_len == 0 and any(len(e) == 0 for e in enc):
+                        raise InvalidArgumentError("suffixes", "an empty prompt has no hidden state")
+                    rows = torch.empty((len(enc), d))
+                    live = [i for i, e in enumerate(enc) if e]
+                    if live:
+                        rows[live] = self._last_hidden([enc[i] for i in live])
+                    for i, e in enumerate(enc):  # empty suffix: the prefix's last position
+                        if not e:
+                            rows[i] = self._prefix_hidden
+                    out[start : start + len(enc)] = rows.double().numpy()
+        except InvalidArgumentError:
+            raise
+        except Exception as exc:
+            raise ScoringError(f"{type(exc).__name__}: {exc}") from exc
+        if not np.all(np.isfinite(out)):
+            raise ScoringError("the model returned non-finite hidden states")
         return out
