@@ -30,7 +30,7 @@ from .errors import (
 if TYPE_CHECKING:
     from .finetune.dpo import DpoSettings
     from .l2d import LanguageToDistribution, ScenarioLibrary
-    from .loop import Forecast, InstructMPC, JointL2D
+    from .loop import AffineHead, Forecast, InstructMPC, JointL2D, OgdSettings
 
 # Names resolved on first use (they pull in the language-model stack lazily).
 _LAZY = {
@@ -38,6 +38,8 @@ _LAZY = {
     "ScenarioLibrary": "instructmpc.l2d",
     "InstructMPC": "instructmpc.loop",
     "JointL2D": "instructmpc.loop",
+    "AffineHead": "instructmpc.loop",
+    "OgdSettings": "instructmpc.loop",
     "Forecast": "instructmpc.loop",
     "DpoSettings": "instructmpc.finetune.dpo",
 }
@@ -52,6 +54,7 @@ def __getattr__(name: str) -> Any:
 
 
 __all__ = [
+    "AffineHead",
     "BatteryMpc",
     "BatteryPlan",
     "BatteryScenarioPlan",
@@ -70,6 +73,7 @@ __all__ = [
     "NotPositiveDefiniteError",
     "NotStabilizableError",
     "NumericalOverflowError",
+    "OgdSettings",
     "RolloutResult",
     "ScenarioLibrary",
     "ShapeError",

@@ -25,6 +25,7 @@ from ..finetune.dpo import DpoSettings
 from ..finetune.pairs import PreferencePair, preference_pairs
 from ..l2d.core import LanguageToDistribution, sanitize_context
 from ..l2d.errors import InvalidArgumentError
+from .affine_head import AffineHead
 from .errors import LoopInputError, LoopStateError, TrainingFailedWarning
 from .forecast import Forecast
 from .joint import JointL2D
@@ -68,7 +69,10 @@ class InstructMPC:
             any object with ``.horizon`` and ``.act(x, forecast)`` (:class:`ScenarioController`).
         l2d: a :class:`~instructmpc.LanguageToDistribution` or a :class:`~instructmpc.JointL2D`
             (several modules whose product is the joint scenario). Its trajectories' horizon must
-            be at least the controller's.
+            be at least the controller's. Or an :class:`~instructmpc.AffineHead` (the provable
+            learner of Theorem 1: frozen language-model features, ``ŵ = Θ φ(c)``, online steps
+            with the tailored loss): it learns by its own step (no pairs, no DPO rounds) and its
+            state is saved in ``run_dir`` at every episode end.
         run_dir: directory for the store, the seen contexts, the state and the adapters;
             reopening an existing one resumes it (rounds, pairs, newest adapter). ``None`` keeps
             everything in memory (nothing survives the process).
@@ -115,6 +119,7 @@ class InstructMPC:
     ) -> None:
         from .._core import LqMpc
 
+        self._head: AffineHead | None = l2d if isinstance(l2d, AffineHead) else None
         if isinstance(controller, LqMpc):
             self._lq = True
         elif isinstance(getattr(controller, "horizon", None), int) and callable(getattr(controller, "act", None)):
@@ -123,21 +128,25 @@ class InstructMPC:
             raise InvalidArgumentError(
                 "controller", "expected an LqMpc or an object with .horizon (int) and .act(x, forecast)"
             )
-        if isinstance(l2d, JointL2D):
-            self._modules: dict[str, LanguageToDistribution] = dict(l2d.modules)
-            self._joint: JointL2D | None = l2d
+        if self._head is not None:
+            self._modules: dict[str, LanguageToDistribution] = {}
+            self._joint: JointL2D | None = None
+        elif isinstance(l2d, JointL2D):
+            self._modules = dict(l2d.modules)
+            self._joint = l2d
         elif isinstance(l2d, LanguageToDistribution):
             self._modules = {"": l2d}
             self._joint = None
         else:
             raise InvalidArgumentError(
-                "l2d", f"expected a LanguageToDistribution or a JointL2D, got {type(l2d).__name__}"
+                "l2d", f"expected a LanguageToDistribution, a JointL2D or an AffineHead, got {type(l2d).__name__}"
             )
         self.controller = controller
         self.l2d = l2d
         self.horizon = int(controller.horizon)
-        first = next(iter(self._modules.values()))
-        self.k, self.n = int(first.trajectories.shape[1]), int(first.trajectories.shape[2])
+        first = next(iter(self._modules.values()), None)
+        self.k: int = self._head.k if self._head is not None else int(first.trajectories.shape[1])  # type: ignore[union-attr]
+        self.n: int = self._head.n if self._head is not None else int(first.trajectories.shape[2])  # type: ignore[union-attr]
         if self.k < self.horizon:
             raise InvalidArgumentError(
                 "l2d", f"scenario trajectories have k = {self.k} steps, the controller's horizon is {self.horizon}"
@@ -172,7 +181,7 @@ class InstructMPC:
             replay,
         )
         self.episode_length = episode_length
-        self._served = _is_served(first.backend)
+        self._served = first is not None and _is_served(first.backend)
         self.train_backend = train_backend
         if train_backend is not None and not hasattr(train_backend, "model"):
             raise InvalidArgumentError("train_backend", "must be a local backend with a model (e.g. HFCausalLMBackend)")
@@ -193,7 +202,15 @@ class InstructMPC:
         self._mem_seen: set[str] = set()
         self._mem_rounds: list[dict[str, Any]] = []
         self._episodes = 0
-        if run_dir is not None:
+        if self._head is not None:
+            # the head learns by its own online step: no pairs, no DPO rounds; its state (Θ, step
+            # counter, pending gradients) is saved in run_dir at every episode end
+            self._head_dir: Path | None = None if run_dir is None else Path(run_dir)
+            if self._head_dir is not None:
+                self._head_dir.mkdir(parents=True, exist_ok=True)
+                if self._head.load(self._head_dir):
+                    self._episodes = self._head.episodes
+        elif run_dir is not None:
             joint = None if self._joint is None or self._joint.explicit is None else self._joint.explicit
             self._run = RunDir(run_dir, self._modules, settings, joint)
             self._episodes = self._run.episodes
@@ -286,6 +303,8 @@ class InstructMPC:
             raise LoopInputError("context", f"must be a str, got {type(context).__name__}")
         if self._acted is not None:
             raise LoopStateError("x", "act() called twice without observe(w) in between")
+        if self._head is not None:
+            return self._act_head(xa, context, trajectories)
         ctx = sanitize_context(context, first_module_max_chars(self._modules))
         probs = {name: m.probabilities([ctx])[0] for name, m in self._modules.items()}
         trajs, baseline = self._step_trajectories(trajectories)
@@ -343,6 +362,9 @@ class InstructMPC:
         t = step.t
         self._t += 1
         self.stats["steps"] += 1
+        if self._head is not None:
+            self._head.observe(wa, learning=self.learning)
+            return 0
         if not self.learning:
             return 0
         self._pending[t] = step
@@ -358,7 +380,11 @@ class InstructMPC:
         pairs added."""
         if self._acted is not None:
             raise LoopStateError("w", "end_episode() called after act() without observe(w)")
-        added = self._reveal(sorted(self._pending)) if self.learning else 0
+        added = self._reveal(sorted(self._pending)) if self.learning and self._head is None else 0
+        if self._head is not None:
+            self._head.end_episode()
+            if self._head_dir is not None:
+                self._head.save(self._head_dir)
         self._pending.clear()
         self._w.clear()
         self._components.clear()
@@ -380,6 +406,23 @@ class InstructMPC:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    def _act_head(self, x: NDArray[np.float64], context: str, trajectories: Any) -> NDArray[np.float64]:
+        """:meth:`act` with an :class:`AffineHead`: the forecast's mean is ``Θ_t φ(c_t)``; its
+        probabilities and trajectories are the frozen L2D's (what the head started from)."""
+        head = self._head
+        assert head is not None
+        if trajectories is not None:
+            raise LoopInputError("trajectories", "an AffineHead predicts from its own parameters; pass none")
+        ctx = sanitize_context(context)
+        h = self.horizon if self.episode_length is None else max(0, min(self.horizon, self.episode_length - self._t))
+        phi, mean = head.act(ctx, h)
+        S = head.features.scenarios
+        forecast = Forecast(head.names, phi[:S].copy(), head.trajectories[:, :h], mean, self._t, ctx)
+        self.last_forecast = forecast
+        u = self.controller.act(x, forecast.mean) if self._lq else self.controller.act(x, forecast)
+        self._acted = _Step(self._t, ctx, {}, {}, head.trajectories, None)
+        return np.asarray(u, dtype=np.float64)
 
     # -- pairs ------------------------------------------------------------------------------
     def _reveal(self, steps: Sequence[int]) -> int:
