@@ -372,13 +372,16 @@ impl LqMpc {
                 .ok_or_else(|| MpcError::param("episode_lengths", "the total number of steps overflows"))?;
         }
         let n = self.n;
-        if w.len() != steps.saturating_mul(n) {
+        if !w.len().is_multiple_of(n) {
             return Err(MpcError::shape(
                 "w",
-                format!(
-                    "expected {steps}x{n} values (steps = sum of episode_lengths = {steps}), got {}",
-                    w.len()
-                ),
+                format!("expected S x {n} values, got {} (not a multiple of {n})", w.len()),
+            ));
+        }
+        if w.len() / n != steps {
+            return Err(MpcError::shape(
+                "episode_lengths",
+                format!("sum to {steps} steps but w has {} rows", w.len() / n),
             ));
         }
         self.check_online(w, phi, p, steps, theta0, radius, grad_bound)?;
@@ -848,7 +851,7 @@ mod tests {
         assert!(matches!(run(&[]), Err(MpcError::InvalidParameter { .. })));
         assert!(matches!(run(&[5, 0, 5]), Err(MpcError::InvalidParameter { .. })));
         assert!(matches!(run(&[usize::MAX, 2]), Err(MpcError::InvalidParameter { .. })));
-        assert!(matches!(run(&[4, 5]), Err(MpcError::Shape { .. })));
+        assert!(matches!(run(&[4, 5]), Err(MpcError::Shape { ref arg, .. }) if arg == "episode_lengths"));
         assert!(run(&[4, 6]).is_ok());
         let (l, g) = mpc
             .loss_grad_prediction(LossKind::Tailored, &w[..2 * n], 2, &vec![0.0; 2 * n])

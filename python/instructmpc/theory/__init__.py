@@ -4,7 +4,8 @@ An affine L2D ``g_θ(c_t) = Φ(c_t) θ`` trained online by the delayed projected
 update with the tailored, MSE or MAE loss; the regret quadratic ``J(θ) − J*``, the exact
 hindsight optimum θ*, and Theorem 1's bound and Corollary 1's constant from their formulas.
 The numerics on the hot path (loss gradients, the online loop, the tailored loss
-discrepancy) are Rust (``instructmpc._core.TheoryCore``).
+discrepancy) are Rust (``instructmpc._core.TheoryCore``). :mod:`.chained` runs the same
+learner over episodes played one after another (one θ, step size in global time).
 """
 
 from __future__ import annotations
@@ -17,14 +18,32 @@ from .bounds import (
     horizon_rule,
     learning_rates,
     theorem1_bound,
+    theorem1_bound_with_rates,
+)
+from .chained import (
+    ChainedRegret,
+    episode_slices,
+    gradient_bounds_chained,
+    loss_discrepancies_chained,
+    regret_and_bound_chained,
+    regret_quadratic_chained,
+    regret_terms_chained,
 )
 from .hindsight import HindsightSolution, hindsight_theta
 from .model import AffineL2D, ParameterBall
-from .system import LOSSES, OnlineResult, RegretQuadratic, TheorySystem
+from .system import (
+    LOSSES,
+    OnlineResult,
+    RegretQuadratic,
+    TheorySystem,
+    check_episode_lengths,
+    episode_horizons,
+)
 
 __all__ = [
     "LOSSES",
     "AffineL2D",
+    "ChainedRegret",
     "Corollary1Constant",
     "HindsightSolution",
     "OnlineResult",
@@ -32,10 +51,19 @@ __all__ = [
     "RegretQuadratic",
     "Theorem1Bound",
     "TheorySystem",
+    "check_episode_lengths",
     "corollary1_constant",
+    "episode_horizons",
+    "episode_slices",
     "gelfand_constant",
+    "gradient_bounds_chained",
     "hindsight_theta",
     "horizon_rule",
     "learning_rates",
+    "loss_discrepancies_chained",
+    "regret_and_bound_chained",
+    "regret_quadratic_chained",
+    "regret_terms_chained",
     "theorem1_bound",
+    "theorem1_bound_with_rates",
 ]

@@ -23,7 +23,7 @@ radius when F is defective; we use ρ(F) itself and compute C_F over a long rang
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -38,6 +38,7 @@ __all__ = [
     "horizon_rule",
     "learning_rates",
     "theorem1_bound",
+    "theorem1_bound_with_rates",
 ]
 
 
@@ -54,36 +55,85 @@ def learning_rates(T: int, k: int, D: float, G: float) -> NDArray[np.float64]:
 
 @dataclass(frozen=True)
 class Theorem1Bound:
-    """The terms of Theorem 1's bound (first statement) and the simplified second statement."""
+    """The terms of Theorem 1's bound (first statement) and the simplified second statement.
+
+    ``simplified`` is the second statement ``2GD√((k−½)T) + D Σ LD_t + (k−1)GD``, which only
+    exists for the paper's rates; :func:`theorem1_bound_with_rates` (arbitrary rates) sets it
+    to NaN.
+    """
 
     distance_term: float  # D²/(2η_{T−1})
     step_term: float  # (k − ½) G² Σ η_t
     discrepancy_term: float  # D Σ LD_t
     delay_term: float  # (k − 1) G D
-    simplified: float  # 2GD√((k−½)T) + D Σ LD_t + (k−1)GD
+    simplified: float  # 2GD√((k−½)T) + D Σ LD_t + (k−1)GD, or NaN (arbitrary rates)
 
     @property
     def total(self) -> float:
         return self.distance_term + self.step_term + self.discrepancy_term + self.delay_term
 
 
-def theorem1_bound(T: int, k: int, D: float, G: float, ld: ArrayLike) -> Theorem1Bound:
-    """Theorem 1 with the paper's learning rate; ``ld`` is LD_t (T,) or its sum (scalar)."""
-    eta = learning_rates(T, k, D, G)
+def _ld_sum(ld: ArrayLike, T: int) -> float:
     ld_arr = np.asarray(ld, dtype=np.float64)
+    if ld_arr.ndim > 1:
+        raise InvalidParameterError("ld", f"must be (T,) or a scalar sum, got shape {ld_arr.shape}")
     if ld_arr.ndim == 1 and ld_arr.shape[0] != T:
         raise InvalidParameterError("ld", f"expected {T} values, got {ld_arr.shape[0]}")
     if np.any(ld_arr < 0) or not np.all(np.isfinite(ld_arr)):
         raise InvalidParameterError("ld", "loss discrepancies must be finite and >= 0")
-    ld_sum = float(ld_arr.sum())
-    disc = D * ld_sum
-    delay = (k - 1) * G * D
+    return float(ld_arr.sum())
+
+
+def theorem1_bound_with_rates(eta: ArrayLike, k: int, D: float, G: float, ld: ArrayLike) -> Theorem1Bound:
+    """Theorem 1's first statement for an arbitrary positive, non-increasing step sequence:
+    ``D²/(2η_{T−1}) + (k − ½) G² Σ_{t<T} η_t + D Σ_{t<T} LD_t + (k − 1) G D``.
+
+    Args:
+        eta: (T,) step sizes η_0..η_{T−1}, all > 0 and finite, non-increasing.
+        k: prediction horizon (>= 1). D: diameter of Θ (> 0). G: gradient bound (> 0).
+        ld: (T,) loss discrepancies LD_t >= 0, or their sum (scalar).
+
+    Returns:
+        :class:`Theorem1Bound` with ``simplified = NaN`` (the second statement needs the
+        paper's rates; see :func:`theorem1_bound`).
+
+    Raises:
+        InvalidParameterError: eta empty, not 1-D, not finite and > 0, or increasing; k < 1;
+            D or G not > 0; bad ld.
+    """
+    eta_arr = np.asarray(eta, dtype=np.float64)
+    if eta_arr.ndim != 1 or eta_arr.size == 0:
+        raise InvalidParameterError("eta", f"must be a non-empty 1-D array, got shape {eta_arr.shape}")
+    if not (np.all(np.isfinite(eta_arr)) and np.all(eta_arr > 0)):
+        raise InvalidParameterError("eta", "step sizes must be finite and > 0")
+    rises = np.flatnonzero(eta_arr[1:] > eta_arr[:-1])
+    if rises.size:
+        t = int(rises[0]) + 1
+        raise InvalidParameterError(
+            "eta", f"must be non-increasing, but eta[{t}] = {eta_arr[t]} > eta[{t - 1}] = {eta_arr[t - 1]}"
+        )
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        raise InvalidParameterError("k", f"must be an integer >= 1, got {k!r}")
+    for name, bound in (("D", D), ("G", G)):
+        if not bound > 0:  # also rejects NaN
+            raise InvalidParameterError(name, f"must be > 0, got {bound}")
+    T = eta_arr.shape[0]
+    ld_sum = _ld_sum(ld, T)
     return Theorem1Bound(
-        distance_term=D * D / (2.0 * eta[-1]),
-        step_term=(k - 0.5) * G * G * float(eta.sum()),
-        discrepancy_term=disc,
-        delay_term=delay,
-        simplified=2.0 * G * D * np.sqrt((k - 0.5) * T) + disc + delay,
+        distance_term=D * D / (2.0 * float(eta_arr[-1])),
+        step_term=(k - 0.5) * G * G * float(eta_arr.sum()),
+        discrepancy_term=D * ld_sum,
+        delay_term=(k - 1) * G * D,
+        simplified=float("nan"),
+    )
+
+
+def theorem1_bound(T: int, k: int, D: float, G: float, ld: ArrayLike) -> Theorem1Bound:
+    """Theorem 1 with the paper's learning rate; ``ld`` is LD_t (T,) or its sum (scalar)."""
+    eta = learning_rates(T, k, D, G)
+    full = theorem1_bound_with_rates(eta, k, D, G, ld)
+    return replace(
+        full, simplified=float(2.0 * G * D * np.sqrt((k - 0.5) * T)) + full.discrepancy_term + full.delay_term
     )
 
 

@@ -14,6 +14,7 @@ quadratic in θ (see :class:`RegretQuadratic`).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,7 +24,14 @@ from .._core import LqMpc, TheoryCore
 from ..errors import InvalidParameterError, ShapeError
 from .model import AffineL2D, ParameterBall
 
-__all__ = ["LOSSES", "OnlineResult", "RegretQuadratic", "TheorySystem"]
+__all__ = [
+    "LOSSES",
+    "OnlineResult",
+    "RegretQuadratic",
+    "TheorySystem",
+    "check_episode_lengths",
+    "episode_horizons",
+]
 
 #: The three prediction losses of the experiments.
 LOSSES: tuple[str, ...] = ("tailored", "mse", "mae")
@@ -33,6 +41,36 @@ def _check_loss(loss: str) -> str:
     if loss not in LOSSES:
         raise InvalidParameterError("loss", f"must be one of {LOSSES}, got {loss!r}")
     return loss
+
+
+def check_episode_lengths(episode_lengths: Sequence[int] | ArrayLike, steps: int) -> NDArray[np.int64]:
+    """Validates the lengths of chained episodes: a non-empty 1-D sequence of integers >= 1
+    summing to ``steps``. Returns them as an int64 array (E,).
+
+    Raises:
+        InvalidParameterError: empty, not integers, or a length < 1.
+        ShapeError: the lengths do not sum to ``steps`` (the rows of w / phi).
+    """
+    arr = np.asarray(episode_lengths)
+    if arr.ndim != 1 or arr.size == 0:
+        raise InvalidParameterError("episode_lengths", f"must be a non-empty 1-D sequence, got shape {arr.shape}")
+    if arr.dtype.kind not in "iu":  # bools are kind "b": rejected too
+        raise InvalidParameterError("episode_lengths", f"must hold integers, got dtype {arr.dtype}")
+    lengths = arr.astype(np.int64)
+    if np.any(lengths < 1):
+        e = int(np.flatnonzero(lengths < 1)[0])
+        raise InvalidParameterError(
+            "episode_lengths", f"every episode must have >= 1 step, episode {e} has {int(lengths[e])}"
+        )
+    total = int(lengths.sum())
+    if total != steps:
+        raise ShapeError("episode_lengths", f"sum to {total} steps but w has {steps} rows")
+    return lengths
+
+
+def episode_horizons(episode_lengths: NDArray[np.int64], k: int) -> NDArray[np.int64]:
+    """``h_s = min(k, end_e(s) − s)`` for every global step s of chained episodes, (S,)."""
+    return np.concatenate([np.minimum(k, int(n) - np.arange(int(n))) for n in episode_lengths])
 
 
 @dataclass(frozen=True)
@@ -254,19 +292,41 @@ class TheorySystem:
         grad_bound: float,
         theta0: ArrayLike | None = None,
         threads: int | None = None,
+        episode_lengths: Sequence[int] | None = None,
     ) -> OnlineResult:
         """Delayed projected OGD (Rust): w (E, T, n) or (T, n), phi (E, T, p) or (T, p).
 
         ``θ_{t+1} = Π_Θ(θ_t − η_t ∇L_{t−k+1}(θ_{t−k+1}))``, ``η_t = D/(G√(2(2k−1)(t+1)))``,
-        θ_0 = 0 (the centre of Θ) unless given.
+        θ_0 = 0 (the centre of Θ) unless given. Without ``episode_lengths`` the E episodes are
+        independent runs, each from θ_0 (in parallel on ``threads``).
+
+        With ``episode_lengths`` (ints >= 1 summing to S), w (S, n) and phi (S, p) are
+        episodes played one after another by ONE learner: each window is cut at its
+        episode's end, θ carries over, and η_t runs in global time (no restart). The result
+        keeps the single-episode shape rules with E = 1: w_hat (1, S, k, n), losses and
+        grad_norms (1, S), theta_final (1, p, k, n); ``threads`` is unused (the chain is
+        sequential).
         """
         _check_loss(loss)
         w_arr = np.asarray(w, dtype=np.float64)
         ph = np.asarray(phi, dtype=np.float64)
+        th0 = np.zeros(self.model.shape) if theta0 is None else self.model.check_theta(theta0, "theta0")
+        if episode_lengths is not None:
+            w_arr = self._w(w_arr)
+            ph = self._phi(ph, w_arr.shape[0])
+            lengths = check_episode_lengths(episode_lengths, w_arr.shape[0])
+            out = self.core.online_chained(
+                loss, w_arr, ph, [int(x) for x in lengths], th0, float(ball.radius), float(grad_bound)
+            )
+            return OnlineResult(
+                w_hat=np.asarray(out["w_hat"])[None],
+                losses=np.asarray(out["losses"])[None],
+                grad_norms=np.asarray(out["grad_norms"])[None],
+                theta_final=np.asarray(out["theta_final"])[None],
+            )
         single = w_arr.ndim == 2
         if single:
             w_arr, ph = w_arr[None], ph[None]
-        th0 = np.zeros(self.model.shape) if theta0 is None else self.model.check_theta(theta0, "theta0")
         out = self.core.online_batch(loss, w_arr, ph, th0, float(ball.radius), float(grad_bound), threads)
         res = OnlineResult(
             w_hat=np.asarray(out["w_hat"]),
@@ -308,3 +368,45 @@ class TheorySystem:
             eta = D / (grad_bound * np.sqrt(2.0 * (2 * k - 1) * (t + 1)))
             thetas.append(ball.project(theta - eta * grad))
         return w_hat
+
+    def online_reference_chained(
+        self,
+        loss: str,
+        w: ArrayLike,
+        phi: ArrayLike,
+        episode_lengths: Sequence[int],
+        ball: ParameterBall,
+        grad_bound: float,
+        theta0: ArrayLike | None = None,
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The chained algorithm of :meth:`online` (``episode_lengths`` given) in plain numpy
+        (slow; tests): keeps θ_0..θ_S, gradients by the closed forms on windows cut at each
+        episode's end, η in global time. Returns (w_hat (S, k, n), theta_final (p, k, n))."""
+        _check_loss(loss)
+        w = self._w(w)
+        steps = w.shape[0]
+        ph = self._phi(phi, steps)
+        hs = episode_horizons(check_episode_lengths(episode_lengths, steps), self.k)
+        k, D = self.k, ball.diameter
+        th0 = np.zeros(self.model.shape) if theta0 is None else self.model.check_theta(theta0, "theta0")
+        thetas = [th0.copy()]
+        w_hat = np.zeros((steps, k, self.n))
+        for t in range(steps):
+            theta = thetas[t]
+            w_hat[t, : hs[t]] = np.einsum("p,pjn->jn", ph[t], theta)[: hs[t]]
+            s = t - k + 1
+            grad = np.zeros(self.model.shape)
+            if s >= 0:
+                h = int(hs[s])
+                e = w[s : s + h] - np.einsum("p,pjn->jn", ph[s], thetas[s])[:h]
+                if loss == "tailored":
+                    psi = np.einsum("jab,jb->a", self.M[:h], e)
+                    gw = -2.0 * np.einsum("jba,b->ja", self.M[:h], self.H @ psi)
+                elif loss == "mse":
+                    gw = -2.0 * e
+                else:
+                    gw = -np.sign(e)
+                grad[:, :h] = np.einsum("p,jn->pjn", ph[s], gw)
+            eta = D / (grad_bound * np.sqrt(2.0 * (2 * k - 1) * (t + 1)))
+            thetas.append(ball.project(theta - eta * grad))
+        return w_hat, thetas[steps]

@@ -286,8 +286,8 @@ impl TheoryCore {
     ///     'theta_final' (p, k, n); the last k − 1 losses of the chain are never applied.
     ///
     /// Raises:
-    ///     ShapeError, NonFiniteError: bad arrays, or lengths that do not sum to S (ShapeError
-    ///     on w). InvalidParameterError: bad loss, radius, grad_bound, theta0 outside the
+    ///     ShapeError, NonFiniteError: bad arrays; ShapeError on episode_lengths when they do
+    ///     not sum to S. InvalidParameterError: bad loss, radius, grad_bound, theta0 outside the
     ///     ball, an empty list, a non-integer or a length < 1 in episode_lengths.
     #[allow(clippy::too_many_arguments)]
     fn online_chained<'py>(
