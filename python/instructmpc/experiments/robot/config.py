@@ -45,6 +45,11 @@ class RobotExperimentConfig:
             model's URL.
         batch_size: contexts per forward pass.
         dpo: settings of one DPO round.
+        ogd_components: principal components of the model's last hidden state in the affine
+            head's features (``instructmpc_ogd``).
+        ogd_basis_episodes: historical episodes whose contexts fix the principal components and
+            the gradient bound G of the head's step size (fresh seeds, before any evaluation).
+        ogd_radius_scale: the head's parameter ball has radius ``ogd_radius_scale · ‖Θ_0‖``.
     """
 
     episodes: int = 20
@@ -65,9 +70,22 @@ class RobotExperimentConfig:
     model: str | None = None
     batch_size: int = 16
     dpo: DpoSettings = field(default_factory=DpoSettings)
+    ogd_components: int = 32
+    ogd_basis_episodes: int = 4
+    ogd_radius_scale: float = 2.0
 
     def __post_init__(self) -> None:
-        for name in ("episodes", "T", "horizon", "threshold", "pairs_per_step", "history_episodes", "batch_size"):
+        for name in (
+            "episodes",
+            "T",
+            "horizon",
+            "threshold",
+            "pairs_per_step",
+            "history_episodes",
+            "batch_size",
+            "ogd_components",
+            "ogd_basis_episodes",
+        ):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:
                 raise InvalidArgumentError(name, f"must be a positive int, got {v!r}")
@@ -81,6 +99,11 @@ class RobotExperimentConfig:
             raise InvalidArgumentError("horizon", f"must be <= T = {self.T}, got {self.horizon}")
         if self.scenario_set not in ("factored", "direction"):
             raise InvalidArgumentError("scenario_set", f"must be 'factored' or 'direction', got {self.scenario_set!r}")
+        r = self.ogd_radius_scale
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or not (1.0 <= r < float("inf")):
+            raise InvalidArgumentError(
+                "ogd_radius_scale", f"must be a finite number >= 1 (the ball holds Θ_0), got {r!r}"
+            )
         if not (0.0 <= self.distractor_prob <= 1.0):
             raise InvalidArgumentError("distractor_prob", f"must be in [0, 1], got {self.distractor_prob!r}")
 
@@ -96,6 +119,8 @@ class RobotExperimentConfig:
             history_episodes=100,
             heldout_episodes=1,
             dpo=DpoSettings(max_steps=3, batch_size=4),
+            ogd_components=4,
+            ogd_basis_episodes=1,
         )
         return replace(base, **overrides)
 

@@ -97,11 +97,20 @@ def write_outputs(exp: Any) -> dict[str, Any]:
                 ]
             )
     atomic_write_text(exp.out / "rounds.csv", _csv(rr))
+    ogd = exp.state.get("ogd", {})
+    regret = ogd.get("regret")
+    if regret is not None:
+        cols = list(regret["rows"][0])
+        atomic_write_text(
+            exp.out / "ogd_regret.csv", _csv([cols] + [[_num(r[c]) for c in cols] for r in regret["rows"]])
+        )
     extra = {
         "rounds": rounds,
         "warmup_episodes": exp.state.get("warmup_done", 0),
         "warmup_costs": exp.state.get("warmup_costs", []),
         "pairs_in_store": loop.pairs if loop is not None else 0,
+        "ogd": {k: v for k, v in ogd.items() if k != "regret"}
+        | ({"checks": {k: v for k, v in regret.items() if k != "rows"}} if regret else {}),
         "timings": exp.timings,
         "l2d_stats": {name: _stats(l2d) for name, l2d in exp._l2d.items()},
         "config": cfg.to_json(),
@@ -109,9 +118,42 @@ def write_outputs(exp: Any) -> dict[str, Any]:
     atomic_write_text(exp.out / "run_info.json", json.dumps(extra, indent=1, default=float))
     try:
         plot(exp)
+        if regret is not None:
+            plot_regret(exp, regret["rows"])
     except ImportError as exc:  # matplotlib missing: outputs without the figure
         warnings.warn(f"no plot: {exc}", stacklevel=2)
     return {"summary": rows, **extra}
+
+
+def _num(v: Any) -> Any:
+    """CSV cell: floats in full precision (regret and bound differ by orders of magnitude)."""
+    if isinstance(v, bool):
+        return str(v).lower()
+    return f"{v:.8g}" if isinstance(v, float) else v
+
+
+def plot_regret(exp: Any, rows: list[dict[str, Any]]) -> Path:
+    """``ogd_regret.png``: the head's measured regret and Theorem 1's bound vs T (log-log)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    T = np.array([r["T"] for r in rows], dtype=float)
+    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    ax.loglog(T, [r["bound"] for r in rows], "k-o", ms=3, label="Theorem 1 bound (measured D, G, LD)")
+    reg = np.array([r["regret"] for r in rows])
+    ax.loglog(T[reg > 0], reg[reg > 0], "-o", color="tab:cyan", ms=3, label="regret vs best fixed head")
+    ax.loglog(T, [r["realised_gap"] for r in rows], ":", color="tab:cyan", label="cost gap to J* (online head)")
+    ax.loglog(T, [r["hindsight_gap"] for r in rows], ":", color="grey", label="cost gap to J* (best fixed head)")
+    ax.set_xlabel("T (steps, episodes chained)")
+    ax.set_ylabel("cost")
+    ax.set_title("instructmpc_ogd: regret and Theorem 1's bound")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = atomic_write(exp.out / "ogd_regret.png", lambda fh: fig.savefig(fh, format="png", dpi=110))
+    plt.close(fig)
+    return path
 
 
 def _stats(l2d: Any) -> dict[str, Any]:
@@ -134,6 +176,7 @@ def plot(exp: Any) -> Path:
         "zero_shot": "tab:orange",
         "zero_shot_calibrated": "tab:purple",
         "instructmpc": "tab:blue",
+        "instructmpc_ogd": "tab:cyan",
         "oracle": "tab:green",
     }
     fig, axes = plt.subplots(1, 3, figsize=(17, 5.6))

@@ -8,6 +8,11 @@ Methods (``summary.csv``):
 - ``zero_shot_calibrated``: the same with contextual calibration (no labels, no training);
 - ``instructmpc``: Algorithm 1 (``im.InstructMPC``, inline DPO rounds every ``threshold`` new
   pairs): warm-up episodes of fresh seeds, then the evaluation episodes, still learning;
+- ``instructmpc_ogd``: the provable learner (``im.AffineHead``): frozen features of the bundled
+  model (its scenario probabilities and principal components of its last hidden state), an affine
+  head started at the paper's L2D and trained online with the tailored loss and Theorem 1's
+  delayed projected step, through the same warm-up and evaluation episodes (:mod:`.ogd`; its
+  regret against the best fixed head in hindsight and Theorem 1's bound: ``ogd_regret.csv``);
 - ``oracle``: MPC with the true disturbances as predictions (horizon k).
 
 References (``perfect_reader.csv``): the perfect reader (the true scenario of each context with
@@ -45,7 +50,14 @@ from .config import CALIBRATION_CONTEXTS, RobotExperimentConfig
 
 __all__ = ["METHODS", "CrashForTest", "EpisodeResult", "RobotExperiment"]
 
-METHODS: tuple[str, ...] = ("classic", "zero_shot", "zero_shot_calibrated", "instructmpc", "oracle")
+METHODS: tuple[str, ...] = (
+    "classic",
+    "zero_shot",
+    "zero_shot_calibrated",
+    "instructmpc",
+    "instructmpc_ogd",
+    "oracle",
+)
 _STATE = "state.json"
 
 
@@ -66,6 +78,7 @@ class EpisodeResult:
     inputs: NDArray[np.float64]
     probs: NDArray[np.float64]
     pairs_added: int = 0
+    w_hat: NDArray[np.float64] | None = None  # (T, k, n) the forecasts' means used (zero-padded)
 
 
 class CrashForTest(RuntimeError):
@@ -223,12 +236,15 @@ class RobotExperiment:
             loop.prefetch(list(contexts))  # type: ignore[arg-type]
         x = env.x0()
         states, inputs, probs = [x.copy()], [], []
+        w_hat = np.zeros((env.T, self.config.horizon, 4))
         added = 0
         for t in range(env.T):
             c = contexts[t] if scripted else contexts(t)  # type: ignore[index, operator]
             rounds = loop.rounds_done
             u = loop.act(x, c)
             probs.append(loop.last_forecast.probabilities)
+            mean = loop.last_forecast.mean
+            w_hat[t, : len(mean)] = mean
             x = env.A @ x + env.B @ u + ep.w[t]
             states.append(x.copy())
             inputs.append(u)
@@ -247,7 +263,7 @@ class RobotExperiment:
         if loop.rounds_done and self.on_pairs_appended is not None and added:
             self.on_pairs_appended(loop.pairs)
         S, U = np.array(states), np.array(inputs)
-        return EpisodeResult(quadratic_cost(S, U, env.Q, env.R, self.mpc.P), S, U, np.array(probs), added)
+        return EpisodeResult(quadratic_cost(S, U, env.Q, env.R, self.mpc.P), S, U, np.array(probs), added, w_hat)
 
     def _after_round(self, loop: Any) -> None:
         r = loop.rounds[-1]
@@ -381,7 +397,7 @@ class RobotExperiment:
 
         cfg = self.config
         t_start = time.perf_counter()
-        bar = progress(3 * cfg.episodes + cfg.max_warmup_episodes, "robot (L2D episodes)", self.progress)
+        bar = progress(4 * cfg.episodes + 2 * cfg.max_warmup_episodes, "robot (L2D episodes)", self.progress)
         try:
             for method in ("classic", "oracle"):
                 for e in range(cfg.episodes):
@@ -400,6 +416,10 @@ class RobotExperiment:
                     bar.update(1)
                 self.timings.setdefault(f"{method}_s", time.perf_counter() - t0)
                 self.heldout(f"before_dpo_{name}", self.l2d(name))
+            # before the DPO loop: the head's features come from the base model, which DPO tunes
+            from .ogd import run_ogd
+
+            run_ogd(self, bar)
             loop = self.loop
             t0 = time.perf_counter()
             warm = self.state.setdefault("warmup_done", 0)

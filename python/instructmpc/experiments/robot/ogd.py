@@ -1,0 +1,239 @@
+"""The ``instructmpc_ogd`` method of the robot experiment, and Theorem 1 measured on it.
+
+The head (:class:`~instructmpc.AffineHead`) is built from what is known before the run:
+
+- features ``φ(c) = [p(s|c); z(c)]`` of the bundled model (the calibrated L2D's joint scenario
+  probabilities and ``ogd_components`` principal components of its last hidden state at the end of
+  each module's prompt), the components fixed on the contexts of ``ogd_basis_episodes`` historical
+  episodes (fresh seeds);
+- ``Θ_0`` = the paper's L2D, the ball ``‖Θ‖ ≤ ogd_radius_scale · ‖Θ_0‖``;
+- the gradient bound G of the step size, measured on the same historical episodes
+  (:meth:`~instructmpc.theory.TheorySystem.gradient_bounds`, the sup over the ball).
+
+It runs through the warm-up episodes and then the evaluation episodes on
+:class:`~instructmpc.InstructMPC`, learning at every step. Afterwards the chain of its episodes
+is replayed through the theory code: the realised cost-gap terms ``ψ_t(Θ_t)'Hψ_t(Θ_t)`` (whose
+per-episode sum is the closed-loop cost minus J*, checked), the best fixed head in hindsight
+over the first T steps (exact: the loss is quadratic in Θ) and Theorem 1's bound with the
+measured constants (D, the G measured on the run, the exact loss discrepancies, the step sizes
+used), for T from 100 steps to the whole chain.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..._durable import atomic_savez
+from .runner import quadratic_cost
+
+__all__ = ["OgdSetup", "make_head", "ogd_regret", "regret_grid", "run_ogd"]
+
+_BASIS_STREAM = 300_000  # episode seeds of the historical episodes (eval: 0.., warm-up: 100_000..)
+METHOD = "instructmpc_ogd"
+
+
+@dataclass
+class OgdSetup:
+    """The head and what its step size and bound are built from."""
+
+    head: Any  # AffineHead
+    system: Any  # TheorySystem (same plant and horizon)
+    ball: Any  # ParameterBall
+    grad_bound_history: float  # G used in η (historical episodes)
+    basis_contexts: int  # distinct contexts the principal components were fitted on
+    seconds: float
+
+
+def make_head(exp: Any) -> OgdSetup:
+    """Features, Θ_0, ball and G from historical episodes (module docstring)."""
+    from ...l2d.features import LanguageFeatures
+    from ...loop import AffineHead, OgdSettings
+    from ...theory import ParameterBall, TheorySystem
+
+    cfg = exp.config
+    t0 = time.perf_counter()
+    l2d = exp.l2d("calibrated" if cfg.calibration else "raw")
+    basis = [exp.episode(_BASIS_STREAM + e) for e in range(cfg.ogd_basis_episodes)]
+    contexts = [c for _, ctx in basis for c in ctx]
+    # saved once: a resumed run uses the very same basis and G (recomputing them could differ in
+    # the last bits and the head's fingerprint would refuse the saved state)
+    saved = exp.run_dir / "ogd_basis.npz"
+    if saved.exists():
+        with np.load(saved, allow_pickle=False) as z:
+            feats = LanguageFeatures.from_basis(l2d, z["mean"], z["basis"], float(z["scale"]))
+            G = float(z["grad_bound"])
+    else:
+        feats = LanguageFeatures(l2d, contexts, components=cfg.ogd_components)
+    system = TheorySystem(exp.env.A, exp.env.B, exp.env.Q, exp.env.R, cfg.horizon, feats.dim)
+    theta0_norm = float(np.linalg.norm(np.asarray(feats.trajectories)[:, : cfg.horizon]))
+    ball = ParameterBall(cfg.ogd_radius_scale * theta0_norm)
+    if not saved.exists():
+        G = max(float(system.gradient_bounds("tailored", ep.w, feats.features(ctx), ball).max()) for ep, ctx in basis)
+        atomic_savez(saved, mean=feats.mean, basis=feats.basis, scale=np.array(feats.scale), grad_bound=np.array(G))
+    head = AffineHead(feats, exp.mpc, OgdSettings(radius=float(ball.radius), grad_bound=G))
+    return OgdSetup(head, system, ball, G, len(set(contexts)), time.perf_counter() - t0)
+
+
+def chain(exp: Any) -> list[tuple[str, int]]:
+    """The head's episodes in order: warm-up 0..W-1, then evaluation 0..E-1."""
+    cfg = exp.config
+    return [("warmup", i) for i in range(cfg.max_warmup_episodes)] + [("eval", e) for e in range(cfg.episodes)]
+
+
+def _path(exp: Any, kind: str, e: int) -> Path:
+    return exp.episode_path(METHOD, e) if kind == "eval" else exp.episode_path(f"{METHOD}-warmup", e)
+
+
+def run_ogd(exp: Any, bar: Any) -> OgdSetup:
+    """Runs (or resumes) the head's chain of episodes; each finished episode's file holds the
+    head's state after it, so a killed run continues from the last finished episode."""
+    from ...loop import InstructMPC
+
+    cfg = exp.config
+    setup = make_head(exp)
+    head = setup.head
+    st = exp.state.setdefault("ogd", {"chain_done": 0, "warmup_costs": []})
+    items = chain(exp)
+    done = int(st["chain_done"])
+    if done:
+        with np.load(_path(exp, *items[done - 1]), allow_pickle=False) as z:
+            head.restore(z)
+        bar.update(done)
+    loop = InstructMPC(exp.mpc, head, None, episode_length=cfg.T)
+    t0 = time.perf_counter()
+    for i in range(done, len(items)):
+        kind, e = items[i]
+        ep, ctx = exp.episode(e, warmup=kind == "warmup")
+        res = exp.run_episode(loop, ep, ctx)
+        atomic_savez(
+            _path(exp, kind, e),
+            states=res.states,
+            inputs=res.inputs,
+            probs=res.probs,
+            w_hat=res.w_hat,
+            **head.state(),
+        )
+        if kind == "eval":
+            exp.state["episodes"].setdefault(METHOD, {})[str(e)] = res.cost
+        else:
+            st["warmup_costs"].append(res.cost)
+        st["chain_done"] = i + 1
+        exp._save_state()
+        bar.update(1)
+    if done < len(items):
+        exp.timings["instructmpc_ogd_s"] = time.perf_counter() - t0 + setup.seconds
+        exp.timings["instructmpc_ogd_setup_s"] = setup.seconds
+        st["head"] = {
+            "features": head.p,
+            "components": cfg.ogd_components,
+            "basis_contexts": setup.basis_contexts,
+            "radius": float(setup.ball.radius),
+            "theta0_norm": float(np.linalg.norm(head.theta0)),
+            "grad_bound_history": setup.grad_bound_history,
+            "updates": int(head.stats["updates"]),
+            "projections": int(head.stats["projections"]),
+            "update_seconds": float(head.stats["update_seconds"]),
+        }
+    if "regret" not in st:
+        t1 = time.perf_counter()
+        st["regret"] = ogd_regret(exp, setup)
+        exp.timings["ogd_regret_s"] = time.perf_counter() - t1
+    exp._save_state()
+    return setup
+
+
+def regret_grid(total: int) -> list[int]:
+    """The T of ``ogd_regret.csv``: 100, 200, 500, 1000, then every 1000, and the whole chain."""
+    grid = [T for T in (100, 200, 500, 1000) if total > T] + list(range(2000, total, 1000))
+    return [*grid, total]
+
+
+def ogd_regret(exp: Any, setup: OgdSetup) -> dict[str, Any]:
+    """Replays the head's chain through the theory code (module docstring); returns the rows
+    of ``ogd_regret.csv`` and the checks."""
+    from ...theory import hindsight_theta
+    from ...theory.bounds import theorem1_bound_with_rates
+    from ...theory.chained import (
+        gradient_bounds_chained,
+        loss_discrepancies_chained,
+        regret_quadratic_chained,
+        regret_terms_chained,
+    )
+
+    cfg = exp.config
+    head, system, ball = setup.head, setup.system, setup.ball
+    w_list, phi_list, wh_list, costs = [], [], [], []
+    for kind, e in chain(exp):
+        ep, ctx = exp.episode(e, warmup=kind == "warmup")
+        with np.load(_path(exp, kind, e), allow_pickle=False) as z:
+            wh_list.append(np.array(z["w_hat"]))
+            S, U = np.array(z["states"]), np.array(z["inputs"])
+        w_list.append(ep.w)
+        phi_list.append(head.features.features(ctx))
+        costs.append(quadratic_cost(S, U, exp.env.Q, exp.env.R, exp.mpc.P) - exp.mpc.optimal_cost(exp.env.x0(), ep.w))
+    W, PHI, WH = np.concatenate(w_list), np.concatenate(phi_list), np.concatenate(wh_list)
+    lengths = [len(w) for w in w_list]
+    terms = regret_terms_chained(system, W, WH, lengths)
+    starts = np.concatenate([[0], np.cumsum(lengths)])
+    gap = [float(terms[a:b].sum()) for a, b in itertools.pairwise(starts)]
+    identity_err = max(abs(g - c) / max(abs(c), 1e-12) for g, c in zip(gap, costs, strict=True))
+    # the loop's predictions are the Rust chained online loop's on the same data
+    replay = system.online(
+        "tailored", W, PHI, ball, setup.grad_bound_history, theta0=head.theta0, episode_lengths=lengths
+    )
+    h_left = np.concatenate([np.minimum(cfg.horizon, n - np.arange(n)) for n in lengths])
+    mask = np.arange(cfg.horizon)[None, :] < h_left[:, None]
+    rw = np.asarray(replay.w_hat).reshape(WH.shape)
+    replay_err = float(np.abs((rw - WH) * mask[:, :, None]).max())
+    G_t = gradient_bounds_chained(system, "tailored", W, PHI, lengths, ball)
+    LD_t = loss_discrepancies_chained(system, "tailored", W, PHI, lengths, ball)
+    total = int(starts[-1])
+    eta = np.array([head.learning_rate(t) for t in range(total)])
+    rows = []
+    for T in regret_grid(total):
+        quad = regret_quadratic_chained(system, W, PHI, lengths, upto=T)
+        best = hindsight_theta(quad, ball)
+        realised = float(terms[:T].sum())
+        G = float(G_t[:T].max())
+        b = theorem1_bound_with_rates(eta[:T], cfg.horizon, ball.diameter, G, LD_t[:T])
+        episode = int(np.searchsorted(starts, T - 1, side="right") - 1)
+        rows.append(
+            {
+                "episode": episode,
+                "T": T,
+                "regret": realised - best.value,
+                "bound": b.total,
+                "realised_gap": realised,
+                "hindsight_gap": best.value,
+                "G": G,
+                "D": ball.diameter,
+                "ld_sum": float(LD_t[:T].sum()),
+                "distance_term": b.distance_term,
+                "step_term": b.step_term,
+                "discrepancy_term": b.discrepancy_term,
+                "delay_term": b.delay_term,
+                "hindsight_active": bool(best.active),
+                "hindsight_kkt_residual": best.kkt_residual,
+            }
+        )
+    return {
+        "rows": rows,
+        "identity_max_rel_err": identity_err,
+        "replay_max_abs_err": replay_err,
+        "grad_bound_history": setup.grad_bound_history,
+        "grad_bound_run": float(G_t.max()),
+        "mean_norm_grad_over_G": float(np.nanmean(np.asarray(replay.grad_norms)) / setup.grad_bound_history),
+        "theta_final_distance_from_theta0": float(np.linalg.norm(head.theta - head.theta0)),
+    }
+
+
+def realised_vs_hindsight(rows: list[dict[str, Any]]) -> NDArray[np.float64]:
+    """``(rows, 3)``: T, regret, bound (for the plot)."""
+    return np.array([[r["T"], r["regret"], r["bound"]] for r in rows], dtype=np.float64)
