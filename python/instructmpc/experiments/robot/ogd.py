@@ -223,8 +223,21 @@ def ogd_regret(exp: Any, setup: OgdSetup) -> dict[str, Any]:
                 "hindsight_kkt_residual": best.kkt_residual,
             }
         )
+    # references on the evaluation episodes: the fixed heads Θ_0 (the paper's L2D: must equal
+    # zero_shot_calibrated) and Θ* (best fixed head in hindsight over the whole chain)
+    theta_star = np.asarray(best.theta).reshape(head.shape)
+    ref: dict[str, list[float]] = {"theta0": [], "best_fixed_in_hindsight": []}
+    for i, (kind, _) in enumerate(chain(exp)):
+        if kind != "eval":
+            continue
+        lo, hi = int(starts[i]), int(starts[i + 1])
+        for name, th in (("theta0", head.theta0), ("best_fixed_in_hindsight", theta_star)):
+            w_hat = system.model.predict(PHI[lo:hi], th)
+            ref[name].append(float(exp.mpc.rollout(exp.env.x0(), W[lo:hi], w_hat).total_cost))
+    ref.update(_perfect_features_reference(exp, setup))
     return {
         "rows": rows,
+        "fixed_head_eval_costs": ref,
         "identity_max_rel_err": identity_err,
         "replay_max_abs_err": replay_err,
         "grad_bound_history": setup.grad_bound_history,
@@ -232,6 +245,45 @@ def ogd_regret(exp: Any, setup: OgdSetup) -> dict[str, Any]:
         "mean_norm_grad_over_G": float(np.nanmean(np.asarray(replay.grad_norms)) / setup.grad_bound_history),
         "theta_final_distance_from_theta0": float(np.linalg.norm(head.theta - head.theta0)),
     }
+
+
+def _perfect_features_reference(exp: Any, setup: OgdSetup) -> dict[str, list[float]]:
+    """The same learner on perfect features (a one-hot of the scenario each context states, the
+    perfect reader's): how far the paper's step moves a head whose features hold everything the
+    text says. ``perfect_reader_theta0`` must equal ``perfect_reader_factored``."""
+    from ...theory import ParameterBall, TheorySystem
+
+    cfg = exp.config
+    W0 = np.asarray(setup.head.trajectories)  # (S, k, n): Θ_0 of the one-hot head
+    S = W0.shape[0]
+    system = TheorySystem(exp.env.A, exp.env.B, exp.env.Q, exp.env.R, cfg.horizon, S)
+    ball = ParameterBall(cfg.ogd_radius_scale * float(np.linalg.norm(W0)))
+
+    def onehot(ep: Any) -> NDArray[np.float64]:
+        idx = [exp.joint_index(lab) for lab in exp.truth(ep)]
+        return np.eye(S)[idx]
+
+    basis = [exp.episode(_BASIS_STREAM + e)[0] for e in range(cfg.ogd_basis_episodes)]
+    G = max(float(system.gradient_bounds("tailored", ep.w, onehot(ep), ball).max()) for ep in basis)
+    eps = [(kind, exp.episode(e, warmup=kind == "warmup")[0]) for kind, e in chain(exp)]
+    W = np.concatenate([ep.w for _, ep in eps])
+    PHI = np.concatenate([onehot(ep) for _, ep in eps])
+    lengths = [len(ep.w) for _, ep in eps]
+    run = system.online("tailored", W, PHI, ball, G, theta0=W0, episode_lengths=lengths)
+    w_hat = np.asarray(run.w_hat).reshape(len(W), cfg.horizon, -1)
+    out: dict[str, list[float]] = {"perfect_reader_theta0": [], "online_head_perfect_features": []}
+    start = 0
+    for (kind, ep), n in zip(eps, lengths, strict=True):
+        if kind == "eval":
+            x0 = exp.env.x0()
+            out["online_head_perfect_features"].append(
+                float(exp.mpc.rollout(x0, ep.w, w_hat[start : start + n]).total_cost)
+            )
+            out["perfect_reader_theta0"].append(
+                float(exp.mpc.rollout(x0, ep.w, system.model.predict(PHI[start : start + n], W0)).total_cost)
+            )
+        start += n
+    return out
 
 
 def realised_vs_hindsight(rows: list[dict[str, Any]]) -> NDArray[np.float64]:

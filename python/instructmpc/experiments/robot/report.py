@@ -104,13 +104,22 @@ def write_outputs(exp: Any) -> dict[str, Any]:
         atomic_write_text(
             exp.out / "ogd_regret.csv", _csv([cols] + [[_num(r[c]) for c in cols] for r in regret["rows"]])
         )
+        fixed: list[list[Any]] = [["head", "episodes", "mean_cost", "std_cost"]]
+        for name, costs in regret["fixed_head_eval_costs"].items():
+            c = np.array(costs)
+            fixed.append([name, len(c), float(c.mean()), float(c.std(ddof=1)) if len(c) > 1 else 0.0])
+        atomic_write_text(exp.out / "ogd_fixed_heads.csv", _csv(fixed))
     extra = {
         "rounds": rounds,
         "warmup_episodes": exp.state.get("warmup_done", 0),
         "warmup_costs": exp.state.get("warmup_costs", []),
         "pairs_in_store": loop.pairs if loop is not None else 0,
         "ogd": {k: v for k, v in ogd.items() if k != "regret"}
-        | ({"checks": {k: v for k, v in regret.items() if k != "rows"}} if regret else {}),
+        | (
+            {"checks": {k: v for k, v in regret.items() if k not in ("rows", "fixed_head_eval_costs")}}
+            if regret
+            else {}
+        ),
         "timings": exp.timings,
         "l2d_stats": {name: _stats(l2d) for name, l2d in exp._l2d.items()},
         "config": cfg.to_json(),
