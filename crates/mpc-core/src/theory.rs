@@ -717,50 +717,6 @@ mod tests {
     }
 
     #[test]
-    fn online_equals_naive_loop_with_theta_history() {
-        // The textbook form: keep θ_0..θ_T, l_s = ∇L_s(θ_s) from loss_grad_theta, then
-        // θ_{t+1} = Π(θ_t − η_t l_{t−k+1}). The production loop never stores θ history.
-        let k = 3;
-        let mpc = robot(k as i64);
-        let (steps, p, n) = (40, 2, 4);
-        let w: Vec<f64> = noise(steps * n, 21).iter().map(|v| 3.0 * v).collect();
-        let phi: Vec<f64> = noise(steps * p, 22).iter().map(|v| v.abs()).collect();
-        let (radius, gb) = (0.4, 2.0);
-        for kind in [LossKind::Tailored, LossKind::Mse, LossKind::Mae] {
-            let run = mpc
-                .online_delayed_ogd(kind, &w, &phi, p, steps, &vec![0.0; p * k * n], radius, gb)
-                .unwrap();
-            let mut thetas = vec![vec![0.0; p * k * n]];
-            for t in 0..steps {
-                let mut th = thetas[t].clone();
-                if t + 1 >= k {
-                    let s = t + 1 - k;
-                    let (_, g) = mpc
-                        .loss_grad_theta(kind, &w[s * n..(s + k) * n], k, &phi[s * p..(s + 1) * p], &thetas[s])
-                        .unwrap();
-                    let eta = 2.0 * radius / (gb * (2.0 * (2.0 * k as f64 - 1.0) * (t + 1) as f64).sqrt());
-                    th.iter_mut().zip(&g).for_each(|(a, b)| *a -= eta * b);
-                    let nr = norm(&th);
-                    if nr > radius {
-                        th.iter_mut().for_each(|a| *a *= radius / nr);
-                    }
-                }
-                thetas.push(th);
-            }
-            for t in 0..steps {
-                let h = k.min(steps - t);
-                let mut wh = vec![0.0; k * n];
-                mpc.predict_into(&phi[t * p..(t + 1) * p], &thetas[t], h, &mut wh);
-                for (i, &v) in wh.iter().enumerate() {
-                    assert!((v - run.w_hat[t * k * n + i]).abs() <= 1e-13, "{kind:?} t={t} i={i}");
-                }
-            }
-            let last = &thetas[steps];
-            assert!(last.iter().zip(&run.theta_final).all(|(a, b)| (a - b).abs() <= 1e-13));
-        }
-    }
-
-    #[test]
     fn chained_with_one_episode_is_the_single_episode_run_bit_for_bit() {
         let k = 4;
         let mpc = robot(k as i64);
@@ -782,24 +738,31 @@ mod tests {
 
     #[test]
     fn chained_equals_naive_loop_with_truncated_windows() {
-        // θ history kept explicitly; windows cut at each episode's end; η in global time.
+        // The textbook form: keep θ_0..θ_T, l_s = ∇L_s(θ_s) from loss_grad_theta, then
+        // θ_{t+1} = Π(θ_t − η_t l_{t−k+1}); windows cut at each episode's end; η in global time.
+        // One episode of 40 steps is the single-episode loop (see the bit-for-bit test above).
+        for lengths in [&[7usize, 2, 12, 9][..], &[40][..]] {
+            chained_vs_naive(lengths);
+        }
+    }
+
+    fn chained_vs_naive(lengths: &[usize]) {
         let k = 4;
         let mpc = robot(k as i64);
         let (p, n) = (2, 4);
-        let lengths = [7usize, 2, 12, 9];
         let steps: usize = lengths.iter().sum();
         let w: Vec<f64> = noise(steps * n, 41).iter().map(|v| 3.0 * v).collect();
         let phi: Vec<f64> = noise(steps * p, 42).iter().map(|v| v.abs()).collect();
         let mut ends = vec![];
         let mut st = 0;
-        for &l in &lengths {
+        for &l in lengths {
             ends.extend(vec![st + l; l]);
             st += l;
         }
         let (radius, gb) = (0.4, 2.0);
         for kind in [LossKind::Tailored, LossKind::Mse, LossKind::Mae] {
             let run = mpc
-                .online_delayed_ogd_chained(kind, &w, &phi, p, &lengths, &vec![0.0; p * k * n], radius, gb)
+                .online_delayed_ogd_chained(kind, &w, &phi, p, lengths, &vec![0.0; p * k * n], radius, gb)
                 .unwrap();
             let mut thetas = vec![vec![0.0; p * k * n]];
             for t in 0..steps {
