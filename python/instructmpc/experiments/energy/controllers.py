@@ -15,6 +15,7 @@ clips it to the actual deficit).
 
 from __future__ import annotations
 
+import abc
 from typing import Any
 
 import numpy as np
@@ -42,7 +43,7 @@ def make_mpc(config: EnergyConfig) -> BatteryMpc:
     )
 
 
-class BatteryController:
+class BatteryController(abc.ABC):
     """Common part: the MPC, the price schedule, counters.
 
     Args:
@@ -79,8 +80,9 @@ class BatteryController:
                 "forecast", f"expected trajectories (S, {self.horizon}, 1), got {forecast.trajectories.shape}"
             )
 
-    def act(self, x: Any, forecast: Forecast) -> NDArray[np.float64]:  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abc.abstractmethod
+    def act(self, x: Any, forecast: Forecast) -> NDArray[np.float64]:
+        """``[u, g]``: battery power and grid-served load of hour ``forecast.t``."""
 
 
 class CertaintyEquivalentBattery(BatteryController):
