@@ -241,3 +241,21 @@ def test_head_at_theta0_reproduces_the_l2d_on_the_bundled_model(plant: Any) -> N
     loop.act(env.x0(), contexts[3])
     np.testing.assert_allclose(loop.last_forecast.mean, l2d.predict(contexts[3:4])[0], rtol=0, atol=1e-12)
     np.testing.assert_allclose(loop.last_forecast.probabilities, l2d.probabilities(contexts[3:4])[0], atol=1e-15)
+
+
+def test_the_docs_example_runs(tmp_path: Path) -> None:
+    import os
+    import subprocess
+    import sys
+
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "loop.md").read_text()
+    code = doc.split("## The provable learner", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
+    env = {**os.environ, "INSTRUCTMPC_TORCH_THREADS": "1"}
+    res = subprocess.run(
+        [sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=300, check=False, env=env
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    words = res.stdout.split()
+    assert words[0] == "updates" and int(words[1]) == 3 * 60 - 3 + 1  # every step from the k-th on
+    assert words[2] == "moved" and float(words[3]) > 0.0
+    assert (tmp_path / "runs" / "cart-head" / "head.npz").is_file()
