@@ -374,3 +374,21 @@ def test_the_docs_example_runs(tmp_path) -> None:  # type: ignore[no-untyped-def
     assert res.returncode == 0, res.stderr[-3000:]
     pairs, rounds = (int(v) for v in res.stdout.split()[1::2])
     assert 1 <= rounds <= pairs // 30, res.stdout  # a round every 30 new pairs
+
+
+def test_with_backend_views_score_with_their_own_backend_and_caches() -> None:
+    from instructmpc.l2d.reference import PerfectReader
+
+    lib = im.ScenarioLibrary.from_dict({"calm": [[0.0, 0.0]], "push": [[0.0, 1.0]]})
+    north = PerfectReader({})
+    l2d = im.LanguageToDistribution(lib, "Cart force", north)
+    north.truth = {l2d.prefix: {l2d.suffix("a push"): " push"}}
+    south = PerfectReader({l2d.prefix: {l2d.suffix("a push"): " calm"}})
+    p_live = l2d.probabilities(["a push"])[0]
+    view = l2d.with_backend(south)
+    p_view = view.probabilities(["a push"])[0]
+    assert p_live.argmax() == 1 and p_view.argmax() == 0  # each its own backend
+    assert view._cache is not l2d._cache and view._hidden_cache is not l2d._hidden_cache
+    assert len(l2d._cache) == 1 and len(view._cache) == 1  # neither wrote into the other
+    assert view.stats["scored"] == 1 and l2d.stats["scored"] == 1
+    assert view.prefix == l2d.prefix and view.names == l2d.names

@@ -300,6 +300,21 @@ class LanguageToDistribution:
         view._last_good = None
         return view
 
+    def with_backend(self, backend: Any) -> LanguageToDistribution:
+        """A view of this L2D scoring with another backend (same prompt, scenarios and
+        calibration) and empty caches of its own, so it never reads or writes this one's
+        (a training copy of the model, a local copy of a served model)."""
+        import copy
+
+        view = copy.copy(self)
+        view.backend = backend
+        view._cache = OrderedDict()
+        view._hidden_cache = OrderedDict()
+        view._cf_logp = None
+        view.stats = dict.fromkeys(self.stats, 0)
+        view._last_good = None
+        return view
+
     def _content_free_logp(self, version: int) -> NDArray[np.float64]:
         """``log p̄(s)``: the model's mean probabilities for the content-free contexts
         (contextual calibration, Zhao et al. 2021: ``p_cal(s|c) ∝ p(s|c) / p̄(s)``), recomputed

@@ -493,16 +493,7 @@ class InstructMPC:
         """The modules DPO trains: the live ones, or views on ``train_backend`` (served L2D)."""
         if not self._served:
             return self._modules
-        import copy
-        from collections import OrderedDict
-
-        out = {}
-        for name, m in self._modules.items():
-            view = copy.copy(m)
-            view.backend = self.train_backend
-            view._cache = OrderedDict()
-            out[name] = view
-        return out
+        return {name: m.with_backend(self.train_backend) for name, m in self._modules.items()}
 
     def _install_adapter(self, path: Path) -> None:
         """Put a finished round's adapter where scoring happens (the live model, or the server)."""

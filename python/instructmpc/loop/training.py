@@ -18,7 +18,6 @@ from __future__ import annotations
 import copy
 import threading
 import time
-from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
@@ -130,13 +129,7 @@ def _training_copy(modules: dict[str, Any]) -> dict[str, Any]:
     backend = copy.copy(src)
     backend.model = copy.deepcopy(src.model)
     backend.invalidate()
-    out = {}
-    for name, m in modules.items():
-        c = copy.copy(m)
-        c.backend = backend
-        c._cache = OrderedDict()  # the copy must not write into the live module's cache
-        out[name] = c
-    return out
+    return {name: m.with_backend(backend) for name, m in modules.items()}
 
 
 class BackgroundTrainer:
