@@ -234,7 +234,7 @@ def ogd_regret(exp: Any, setup: OgdSetup) -> dict[str, Any]:
         for name, th in (("theta0", head.theta0), ("best_fixed_in_hindsight", theta_star)):
             w_hat = system.model.predict(PHI[lo:hi], th)
             ref[name].append(float(exp.mpc.rollout(exp.env.x0(), W[lo:hi], w_hat).total_cost))
-    ref.update(_perfect_features_reference(exp, setup))
+    ref.update(_perfect_features_reference(exp, setup, W, PHI, lengths))
     return {
         "rows": rows,
         "fixed_head_eval_costs": ref,
@@ -247,10 +247,32 @@ def ogd_regret(exp: Any, setup: OgdSetup) -> dict[str, Any]:
     }
 
 
-def _perfect_features_reference(exp: Any, setup: OgdSetup) -> dict[str, list[float]]:
+#: step-size multiples of the paper's η measured beside it (outside the paper's choice; Theorem 1's
+#: first statement still bounds them)
+STEP_SCALES: tuple[float, ...] = (10.0, 100.0)
+
+
+def _eval_costs(
+    exp: Any, system: Any, W: Any, PHI: Any, lengths: list[int], ball: Any, G: float, theta0: Any
+) -> list[float]:
+    """Evaluation-episode costs of the chained online learner replayed in Rust (step ``D/(G…)``)."""
+    run = system.online("tailored", W, PHI, ball, G, theta0=theta0, episode_lengths=lengths)
+    w_hat = np.asarray(run.w_hat).reshape(len(W), exp.config.horizon, -1)
+    out, start = [], 0
+    for (kind, _), n in zip(chain(exp), lengths, strict=True):
+        if kind == "eval":
+            out.append(float(exp.mpc.rollout(exp.env.x0(), W[start : start + n], w_hat[start : start + n]).total_cost))
+        start += n
+    return out
+
+
+def _perfect_features_reference(
+    exp: Any, setup: OgdSetup, W: Any, PHI_lm: Any, lengths: list[int]
+) -> dict[str, list[float]]:
     """The same learner on perfect features (a one-hot of the scenario each context states, the
     perfect reader's): how far the paper's step moves a head whose features hold everything the
-    text says. ``perfect_reader_theta0`` must equal ``perfect_reader_factored``."""
+    text says; and both heads with the step multiplied by :data:`STEP_SCALES`.
+    ``perfect_reader_theta0`` must equal ``perfect_reader_factored``."""
     from ...theory import ParameterBall, TheorySystem
 
     cfg = exp.config
@@ -265,24 +287,19 @@ def _perfect_features_reference(exp: Any, setup: OgdSetup) -> dict[str, list[flo
 
     basis = [exp.episode(_BASIS_STREAM + e)[0] for e in range(cfg.ogd_basis_episodes)]
     G = max(float(system.gradient_bounds("tailored", ep.w, onehot(ep), ball).max()) for ep in basis)
-    eps = [(kind, exp.episode(e, warmup=kind == "warmup")[0]) for kind, e in chain(exp)]
-    W = np.concatenate([ep.w for _, ep in eps])
-    PHI = np.concatenate([onehot(ep) for _, ep in eps])
-    lengths = [len(ep.w) for _, ep in eps]
-    run = system.online("tailored", W, PHI, ball, G, theta0=W0, episode_lengths=lengths)
-    w_hat = np.asarray(run.w_hat).reshape(len(W), cfg.horizon, -1)
-    out: dict[str, list[float]] = {"perfect_reader_theta0": [], "online_head_perfect_features": []}
-    start = 0
-    for (kind, ep), n in zip(eps, lengths, strict=True):
-        if kind == "eval":
-            x0 = exp.env.x0()
-            out["online_head_perfect_features"].append(
-                float(exp.mpc.rollout(x0, ep.w, w_hat[start : start + n]).total_cost)
-            )
-            out["perfect_reader_theta0"].append(
-                float(exp.mpc.rollout(x0, ep.w, system.model.predict(PHI[start : start + n], W0)).total_cost)
-            )
-        start += n
+    PHI = np.concatenate([onehot(exp.episode(e, warmup=kind == "warmup")[0]) for kind, e in chain(exp)])
+    out = {"online_head_perfect_features": _eval_costs(exp, system, W, PHI, lengths, ball, G, W0)}
+    starts = np.concatenate([[0], np.cumsum(lengths)])
+    out["perfect_reader_theta0"] = [
+        float(exp.mpc.rollout(exp.env.x0(), W[a:b], system.model.predict(PHI[a:b], W0)).total_cost)
+        for (kind, _), a, b in zip(chain(exp), starts[:-1], starts[1:], strict=True)
+        if kind == "eval"
+    ]
+    for c in STEP_SCALES:
+        out[f"online_head_step_x{c:g}"] = _eval_costs(
+            exp, setup.system, W, PHI_lm, lengths, setup.ball, setup.grad_bound_history / c, setup.head.theta0
+        )
+        out[f"online_head_perfect_features_step_x{c:g}"] = _eval_costs(exp, system, W, PHI, lengths, ball, G / c, W0)
     return out
 
 
