@@ -97,7 +97,7 @@ class _Pending:
 
     tau: int  # global step
     phi: NDArray[np.float64]  # (p,)
-    theta: NDArray[np.float64]  # (p, k, n), Θ_τ
+    w_hat: NDArray[np.float64]  # (k, n), Θ_τ φ: all the gradient at Θ_τ needs of Θ_τ
     window: list[NDArray[np.float64]]  # revealed w_τ, w_{τ+1}, ... of its episode (<= k)
     closed: bool = False  # its episode ended: the window is final
 
@@ -197,9 +197,9 @@ class AffineHead:
         phi = np.asarray(self.features.features([context])[0], dtype=np.float64)
         if phi.shape != (self.p,) or not np.all(np.isfinite(phi)):
             raise LoopInputError("context", f"the features are not a finite ({self.p},) vector: {phi.shape}")
-        w_hat = np.einsum("p,pjn->jn", phi, self.theta)[:hh]
-        self._acted = _Pending(self.tau, phi, self.theta.copy(), [])
-        return phi, w_hat
+        w_hat = np.einsum("p,pjn->jn", phi, self.theta)
+        self._acted = _Pending(self.tau, phi, w_hat, [])
+        return phi, w_hat[:hh].copy()
 
     def observe(self, w: Any, *, learning: bool = True) -> None:
         """Reveal ``w_τ``: extend the open windows and, if ``learning``, apply ``l_{τ−k+1}``."""
@@ -238,8 +238,11 @@ class AffineHead:
     def _apply(self, p: _Pending, tau: int) -> None:
         t0 = time.perf_counter()
         window = np.stack(p.window)
-        _, grad = self.core.loss_grad(self.settings.loss, window, p.phi, p.theta)
-        th = self.theta - self.learning_rate(tau) * np.asarray(grad)
+        h = len(window)
+        # ∇_Θ L = φ ⊗ ∇_ŵ L (ŵ = Θ φ is linear in Θ), rows j >= h zero
+        _, g_w = self.core.loss_grad_prediction(self.settings.loss, window, p.w_hat[:h])
+        th = self.theta.copy()
+        th[:, :h] -= self.learning_rate(tau) * np.einsum("p,jn->pjn", p.phi, np.asarray(g_w))
         nrm = float(np.linalg.norm(th))
         if nrm > self.settings.radius:
             th *= self.settings.radius / nrm
@@ -261,7 +264,7 @@ class AffineHead:
 
     def state(self) -> dict[str, NDArray[Any]]:
         """The learner's state as arrays (Θ, τ, episodes, the pending gradients' steps, features,
-        parameters and windows, and the fingerprint): what :meth:`restore` takes back. Only
+        predictions and windows, and the fingerprint): what :meth:`restore` takes back. Only
         between episodes, when the pending windows are final."""
         if self._t != 0 or self._acted is not None:
             raise LoopStateError("state", "the state is only taken between episodes (after end_episode())")
@@ -276,7 +279,7 @@ class AffineHead:
             "head_episodes": np.array(self.episodes),
             "head_pending_tau": np.array([p.tau for p in pend], dtype=np.int64),
             "head_pending_phi": np.array([p.phi for p in pend]).reshape(len(pend), self.p),
-            "head_pending_theta": np.array([p.theta for p in pend]).reshape(len(pend), *self.shape),
+            "head_pending_w_hat": np.array([p.w_hat for p in pend]).reshape(len(pend), self.k, self.n),
             "head_pending_windows": windows,
             "head_pending_lengths": np.array([len(p.window) for p in pend], dtype=np.int64),
         }
@@ -293,11 +296,11 @@ class AffineHead:
         self.theta = theta
         self.tau, self.episodes = int(state["head_tau"]), int(state["head_episodes"])
         self._pending = deque(
-            _Pending(int(t), np.array(ph), np.array(th), list(np.array(win[:ln])), closed=True)
-            for t, ph, th, win, ln in zip(
+            _Pending(int(t), np.array(ph), np.array(wh), list(np.array(win[:ln])), closed=True)
+            for t, ph, wh, win, ln in zip(
                 state["head_pending_tau"],
                 state["head_pending_phi"],
-                state["head_pending_theta"],
+                state["head_pending_w_hat"],
                 state["head_pending_windows"],
                 state["head_pending_lengths"],
                 strict=True,
