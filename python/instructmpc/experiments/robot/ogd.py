@@ -301,8 +301,3 @@ def _perfect_features_reference(
         )
         out[f"online_head_perfect_features_step_x{c:g}"] = _eval_costs(exp, system, W, PHI, lengths, ball, G / c, W0)
     return out
-
-
-def realised_vs_hindsight(rows: list[dict[str, Any]]) -> NDArray[np.float64]:
-    """``(rows, 3)``: T, regret, bound (for the plot)."""
-    return np.array([[r["T"], r["regret"], r["bound"]] for r in rows], dtype=np.float64)
