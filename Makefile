@@ -49,7 +49,7 @@ build: venv
 	$(PIP) install -q --no-deps --force-reinstall dist/instructmpc-*.whl
 
 # The robot-tracking experiment end to end (classic, zero_shot, instructmpc with DPO, the affine head, oracle;
-# bundled SmolLM2-135M): rewrites results/robot/ (13 min here on a quiet machine; see
+# bundled SmolLM2-135M): rewrites results/robot/ (13 min here on a quiet machine, 16 with a test run beside it; see
 # docs/results-robot.md). docs/results-robot.md is the
 # write-up of a committed run; nothing regenerates it.
 demo: build
