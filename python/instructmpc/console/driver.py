@@ -525,11 +525,10 @@ class ConsoleDriver:
         mean = np.asarray(fc.mean, dtype=np.float64)
         uc = np.asarray(self._shadow.act(xc, np.zeros((self._k, 4))), dtype=np.float64)
         w = ep.w[t]
-        stage = float(x @ env.Q @ x + u @ env.R @ u)
-        stage_c = float(xc @ env.Q @ xc + uc @ env.R @ uc)
-        A, B = env.A, env.B
-        x_next = A @ x + B @ u + w
-        xc_next = A @ xc + B @ uc + w
+        stage = env.stage_cost(x, u)
+        stage_c = env.stage_cost(xc, uc)
+        x_next = env.step(x, u, w)
+        xc_next = env.step(xc, uc, w)
         loop.observe(w)
         t1 = t + 1
         ended = t1 >= self.config.T

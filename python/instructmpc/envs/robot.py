@@ -183,6 +183,14 @@ class RobotTracking:
         """Initial state: on the path, at rest."""
         return np.zeros(4)
 
+    def step(self, x: NDArray[np.float64], u: NDArray[np.float64], w: NDArray[np.float64]) -> NDArray[np.float64]:
+        """One plant step ``x_{t+1} = A x_t + B u_t + w_t``: state ``(4,)``, input ``(2,)``, disturbance ``(4,)``."""
+        return self.A @ x + self.B @ u + w
+
+    def stage_cost(self, x: NDArray[np.float64], u: NDArray[np.float64]) -> float:
+        """Stage cost ``x'Qx + u'Ru`` of one step (the terminal cost ``x_T'Px_T`` is the controller's)."""
+        return float(x @ self.Q @ x + u @ self.R @ u)
+
 
 def windows(w: NDArray[np.float64], k: int) -> NDArray[np.float64]:
     """``(T, k, n)`` windows ``w_{t..t+k-1}``, zero-padded past the end."""

@@ -245,7 +245,7 @@ class RobotExperiment:
             probs.append(loop.last_forecast.probabilities)
             mean = loop.last_forecast.mean
             w_hat[t, : len(mean)] = mean
-            x = env.A @ x + env.B @ u + ep.w[t]
+            x = env.step(x, u, ep.w[t])
             states.append(x.copy())
             inputs.append(u)
             n = loop.observe(ep.w[t])
