@@ -68,11 +68,95 @@ def test_exception_classes_are_imported_once(monkeypatch: pytest.MonkeyPatch) ->
     assert type(info.value) is original
 
 
-ALL_CLASSES = [getattr(errors, n) for n in errors.__all__] + [
-    getattr(l2d_errors, n)
-    for n in l2d_errors.__all__
-    if issubclass(getattr(l2d_errors, n), Exception) and not issubclass(getattr(l2d_errors, n), Warning)
+# Classes whose first slots are not (argument, message): what failed is a URL (the served
+# model's errors) or the instruction's length; they have their own tests below.
+OWN_CONSTRUCTOR = (errors.ServerError, errors.InstructionTooLongError)
+ALL_CLASSES = [
+    c
+    for c in dict.fromkeys(
+        [getattr(errors, n) for n in errors.__all__] + [getattr(l2d_errors, n) for n in l2d_errors.__all__]
+    )
+    if isinstance(c, type) and issubclass(c, Exception) and not issubclass(c, (Warning, *OWN_CONSTRUCTOR))
 ]
+
+
+def test_one_root_above_every_error_and_warning() -> None:
+    """Every exception class of the package derives from ``im.InstructMPCError``, every warning from
+    ``im.InstructMPCWarning``, and today's edges hold (served errors are scoring errors, input errors
+    are ``ValueError``s)."""
+    classes = [c for c in (getattr(errors, n) for n in errors.__all__) if isinstance(c, type)]
+    assert len(classes) > 30
+    for c in classes:
+        root = errors.InstructMPCWarning if issubclass(c, Warning) else errors.InstructMPCError
+        assert issubclass(c, root), c
+    assert issubclass(errors.MpcError, im.InstructMPCError) and issubclass(errors.L2DError, im.InstructMPCError)
+    assert issubclass(errors.ServerError, errors.ScoringError)
+    assert issubclass(errors.ServerTimeoutError, TimeoutError)
+    assert issubclass(errors.LoopInputError, ValueError) and issubclass(errors.InvalidArgumentError, ValueError)
+    assert issubclass(errors.ScoringFallbackWarning, RuntimeWarning)
+    assert issubclass(errors.AdapterFallbackWarning, UserWarning)
+    from instructmpc.l2d import served
+    from instructmpc.loop import errors as loop_errors
+
+    # the old homes re-export the very same classes
+    assert served.ServerError is errors.ServerError and loop_errors.LoopError is errors.LoopError
+    assert l2d_errors.InvalidArgumentError is im.InvalidArgumentError
+
+
+def test_served_and_console_errors_keep_their_constructors() -> None:
+    err = errors.ServerHTTPError("http://h/v1", "bad gateway", 502, "body")
+    assert (err.url, err.reason, err.status, err.body) == ("http://h/v1", "bad gateway", 502, "body")
+    back = pickle.loads(pickle.dumps(err))
+    assert type(back) is errors.ServerHTTPError and str(back) == str(err) == "bad gateway (http://h/v1)"
+    long = errors.InstructionTooLongError(600, 500)
+    assert (long.length, long.limit, long.argument) == (600, 500, "text") and isinstance(long, ValueError)
+
+
+@pytest.mark.parametrize(
+    ("value", "kwargs", "ok"),
+    [
+        (3, {}, True),
+        (np.int64(3), {}, True),
+        (0, {}, False),
+        (0, {"minimum": 0}, True),
+        (True, {"minimum": 0}, False),
+        (2.0, {}, False),
+        (None, {}, False),
+        (None, {"allow_none": True}, True),
+        (70000, {"minimum": 0, "maximum": 65535}, False),
+    ],
+)
+def test_check_int(value: object, kwargs: dict, ok: bool) -> None:
+    if ok:
+        assert errors.check_int("n", value, **kwargs) == value
+    else:
+        with pytest.raises(errors.InvalidArgumentError) as info:
+            errors.check_int("n", value, **kwargs)
+        assert info.value.argument == "n" and repr(value) in info.value.message
+
+
+@pytest.mark.parametrize(
+    ("value", "kwargs", "ok"),
+    [
+        (1.5, {}, True),
+        (2, {"minimum": 0, "strict_minimum": True}, True),
+        (0.0, {"minimum": 0, "strict_minimum": True}, False),
+        (float("nan"), {}, False),
+        (float("inf"), {}, False),
+        (True, {}, False),
+        ("1", {}, False),
+        (1.1, {"maximum": 1}, False),
+    ],
+)
+def test_check_real(value: object, kwargs: dict, ok: bool) -> None:
+    if ok:
+        assert errors.check_real("x", value, **kwargs) == float(value)  # type: ignore[arg-type]
+    else:
+        with pytest.raises(errors.InvalidArgumentError) as info:
+            errors.check_real("x", value, error=errors.InvalidArgumentError, **kwargs)
+        assert info.value.argument == "x"
+    with pytest.raises(errors.InvalidParameterError):
+        errors.check_real("x", float("nan"), error=errors.InvalidParameterError)
 
 
 @pytest.mark.parametrize("cls", ALL_CLASSES, ids=lambda c: c.__name__)

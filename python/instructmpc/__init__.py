@@ -11,13 +11,18 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
+from . import errors as errors  # the one exceptions namespace: im.errors
 from ._core import BatteryMpc, BatteryPlan, BatteryScenarioPlan, LqMpc, RolloutResult, __version__, solve_dare
 from .control import perfect_predictions, zero_predictions
 from .errors import (
     ConvergenceError,
+    InstructMPCError,
+    InstructMPCWarning,
     InternalError,
+    InvalidArgumentError,
     InvalidHorizonError,
     InvalidParameterError,
+    L2DError,
     MpcError,
     NonFiniteError,
     NotPositiveDefiniteError,
@@ -62,10 +67,14 @@ __all__ = [
     "DpoSettings",
     "Forecast",
     "InstructMPC",
+    "InstructMPCError",
+    "InstructMPCWarning",
     "InternalError",
+    "InvalidArgumentError",
     "InvalidHorizonError",
     "InvalidParameterError",
     "JointL2D",
+    "L2DError",
     "LanguageToDistribution",
     "LqMpc",
     "MpcError",

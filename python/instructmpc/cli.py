@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import re
 import sys
 from collections.abc import Sequence
 
@@ -19,7 +18,6 @@ from .experiments import costs
 __all__ = ["build_parser", "main"]
 
 _EXPERIMENTS = ("robot", "energy", "theory")
-_NAMED_MESSAGE = re.compile(r"([A-Za-z_][A-Za-z0-9_]*): (.+)", re.DOTALL)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,32 +42,19 @@ def build_parser() -> argparse.ArgumentParser:
 def _input_error(err: BaseException) -> tuple[str | None, str] | None:
     """``(argument, message)`` if ``err`` is a user-input error of this package, else ``None``.
 
-    Input errors are the package's ``ValueError`` subclasses (control core and L2D), which
-    name the offending argument in ``.argument``, and :class:`ModelLoadError` (a model path
+    Input errors are the package's ``ValueError`` subclasses (one root,
+    :class:`~instructmpc.errors.InstructMPCError`), which carry the offending argument in
+    ``.argument`` and what is wrong in ``.message``, and :class:`ModelLoadError` (a model path
     that cannot be loaded). Anything else is a bug or an environment failure and keeps its
     traceback.
     """
-    from .errors import MpcError
-    from .l2d.errors import L2DError, ModelLoadError
+    from .errors import InstructMPCError, ModelLoadError
 
     if isinstance(err, ModelLoadError):
         return "model", str(err)
-    if not (isinstance(err, ValueError) and isinstance(err, (MpcError, L2DError))):
+    if not (isinstance(err, ValueError) and isinstance(err, InstructMPCError)):
         return None
-    argument = getattr(err, "argument", None)
-    message = getattr(err, "message", None)
-    if not isinstance(message, str) or not message:
-        message = str(err)
-    if not isinstance(argument, str) or not argument:
-        # Without the attribute the package's convention is a message "argument: what is wrong".
-        named = _NAMED_MESSAGE.match(message)
-        return (named.group(1), named.group(2)) if named else (None, message)
-    # The classes' str() repeats the argument; print it once.
-    for prefix in (f"invalid argument `{argument}`: ", f"{argument}: "):
-        if message.startswith(prefix):
-            message = message[len(prefix) :]
-            break
-    return argument, message
+    return err.argument or None, err.message or str(err)
 
 
 def _option_name(parser: argparse.ArgumentParser, argument: str) -> str:

@@ -1,11 +1,12 @@
-"""Exception classes of instructmpc.
+"""Every exception and warning class of instructmpc, and the small validation helpers.
 
-Every error raised by the Rust core is an instance of one of these; each variant of the Rust
-error enum has its own class. Input errors also derive from :class:`ValueError`, so
-``except ValueError`` keeps working for callers that do not know this package.
+One root: :class:`InstructMPCError`. Below it :class:`MpcError` (the Rust control core and the
+numeric Python helpers; each variant of the Rust error enum has its own class) and
+:class:`L2DError` (language model, scoring, served models, the closed loop, the console). Input
+errors also derive from :class:`ValueError`, so ``except ValueError`` keeps working for callers
+that do not know this package. Warnings derive from :class:`InstructMPCWarning`.
 
-One constructor convention for every error class of the package (this module and
-:mod:`instructmpc.l2d.errors`)::
+One constructor convention for every error class::
 
     Cls(argument, message, *details)
 
@@ -13,31 +14,67 @@ One constructor convention for every error class of the package (this module and
 is wrong with it, and ``details`` are the class's own structured fields (``index`` of
 :class:`NonFiniteError`, ``residual`` of :class:`NotStabilizableError`, ...), positional or by
 keyword. All of them become attributes (``err.argument``, ``err.message``, ``err.index``, ...).
-The one-string form ``Cls(message)`` is accepted too and gives ``argument = None``.
+The one-string form ``Cls(message)`` is accepted too and gives ``argument = None``. (The served
+model's errors take ``(url, reason)`` and :class:`ModelLoadError` ``(path, message)``: what failed
+there is a URL or a file, not an argument.)
+
+The old homes (``instructmpc.l2d.errors``, ``instructmpc.loop.errors``, ...) re-export these.
 """
 
 from __future__ import annotations
 
+import numbers
 from typing import Any
 
 __all__ = [
+    "AdapterFallbackWarning",
+    "AdapterUnsupportedError",
+    "CandidateMissingError",
     "ConvergenceError",
+    "InstructMPCError",
+    "InstructMPCWarning",
+    "InstructionTooLongError",
     "InternalError",
+    "InvalidArgumentError",
     "InvalidHorizonError",
     "InvalidParameterError",
+    "L2DError",
+    "LoopError",
+    "LoopInputError",
+    "LoopStateError",
+    "MalformedResponseError",
+    "ModelLoadError",
     "MpcError",
     "NonFiniteError",
     "NotPositiveDefiniteError",
     "NotStabilizableError",
     "NumericalOverflowError",
+    "OutputDirError",
+    "RunDirMismatchError",
+    "ScenarioError",
+    "ScoringError",
+    "ScoringFallbackWarning",
+    "ServerCapabilityError",
+    "ServerError",
+    "ServerHTTPError",
+    "ServerStartError",
+    "ServerTimeoutError",
+    "ServerUnreachableError",
     "ShapeError",
     "SolverError",
+    "SuffixTruncatedWarning",
+    "TooManySubscribersError",
+    "TornLineWarning",
+    "TrainingFailedWarning",
+    "check_bool",
+    "check_int",
+    "check_real",
 ]
 
 
 class _StructuredError(Exception):
-    """Shared base of :class:`MpcError` and :class:`instructmpc.l2d.errors.L2DError`: the
-    ``Cls(argument, message)`` constructor and the ``argument`` / ``message`` attributes.
+    """The ``Cls(argument, message)`` constructor and the ``argument`` / ``message`` attributes
+    that every error class of the package shares.
 
     Attributes:
         argument: name of the offending argument, or ``None``.
@@ -72,7 +109,17 @@ def _rebuild(cls: type[_StructuredError], state: dict[str, Any]) -> _StructuredE
     return err
 
 
-class MpcError(_StructuredError):
+class InstructMPCError(_StructuredError):
+    """The root of every error raised by instructmpc: ``except im.InstructMPCError`` catches them all."""
+
+
+class InstructMPCWarning(Warning):
+    """The root of every warning instructmpc emits (each also derives from the builtin category
+    it had before: ``RuntimeWarning`` or ``UserWarning``)."""
+
+
+# -- the control core ---------------------------------------------------------------------
+class MpcError(InstructMPCError):
     """Base class of every error raised by instructmpc's control core."""
 
 
@@ -170,3 +217,272 @@ class InternalError(MpcError, RuntimeError):
 
 class NumericalOverflowError(MpcError, ValueError):
     """A result overflowed to inf/NaN because the inputs are too large in magnitude."""
+
+
+# -- language model and scoring -----------------------------------------------------------
+class L2DError(InstructMPCError):
+    """Base class of every error raised by :mod:`instructmpc.l2d` (and, by today's edges, of the
+    loop's and the served model's errors)."""
+
+
+class InvalidArgumentError(L2DError, ValueError):
+    """An argument has the wrong type, shape or value: ``InvalidArgumentError(argument, message)``.
+
+    Attributes:
+        argument: name of the offending argument.
+        message: what is wrong with it.
+    """
+
+    def _text(self) -> str:
+        return f"invalid argument `{self.argument}`: {self.message}" if self.argument else self.message
+
+
+class ScenarioError(InvalidArgumentError):
+    """A scenario set is malformed (empty, ragged shapes, non-finite, duplicate names)."""
+
+
+class ModelLoadError(L2DError, OSError):
+    """A language model (or tokenizer, or adapter) could not be loaded:
+    ``ModelLoadError(path, message, argument=None)`` — the thing that failed is a file, so the
+    path takes the first slot; ``argument`` optionally names the argument that gave it.
+
+    Attributes:
+        path: the path (or identifier) that failed to load.
+        message: why.
+        argument: the argument that named the path, if given.
+    """
+
+    def __init__(self, path: str, message: str | None = None, argument: str | None = None) -> None:
+        self.path = path
+        super().__init__(argument, "" if message is None else message)
+
+    def _text(self) -> str:
+        return f"could not load language model from {self.path!r}: {self.message}"
+
+
+class ScoringError(L2DError, RuntimeError):
+    """A backend failed to score prompts (raised by backends, caught by the L2D module)."""
+
+
+class ScoringFallbackWarning(InstructMPCWarning, RuntimeWarning):
+    """Emitted when scoring failed and the L2D module fell back to its prior."""
+
+
+class SuffixTruncatedWarning(InstructMPCWarning, UserWarning):
+    """A prompt suffix (the context part) was longer than ``max_suffix_tokens``: its first tokens
+    were dropped before scoring. Emitted once per distinct suffix."""
+
+
+# -- served models --------------------------------------------------------------------------
+class ServerError(ScoringError):
+    """A served model could not score: ``ServerError(url, reason)``.
+
+    Attributes:
+        url: the URL of the request that failed.
+        reason: what went wrong, in words.
+    """
+
+    def __init__(self, url: str, reason: str) -> None:
+        self.url = url
+        self.reason = reason
+        text = f"{reason} ({url})"
+        super().__init__(None, text)  # the package's (argument, message) convention
+        self.message = text
+        self.args = (text,)
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        # Rebuilt through the constructor: the OSError-derived subclasses cannot be created
+        # with a bare __new__ (the package's generic unpickler).
+        return (type(self), self._ctor_args())
+
+    def _ctor_args(self) -> tuple[Any, ...]:
+        return (self.url, self.reason)
+
+
+class ServerUnreachableError(ServerError, ConnectionError):
+    """No answer: connection refused, host not found, or the connection kept being reset."""
+
+
+class ServerStartError(ServerUnreachableError):
+    """A server this process started exited or did not answer in time."""
+
+
+class ServerTimeoutError(ServerError, TimeoutError):
+    """The server did not answer within the time-out (after the retries)."""
+
+
+class ServerHTTPError(ServerError):
+    """The server answered with an HTTP error status.
+
+    Attributes:
+        status: the HTTP status code (4xx, 5xx).
+        body: the start of the answer's body (what the server said).
+    """
+
+    def __init__(self, url: str, reason: str, status: int, body: str = "") -> None:
+        self.status = status
+        self.body = body
+        super().__init__(url, reason)
+
+    def _ctor_args(self) -> tuple[Any, ...]:
+        return (self.url, self.reason, self.status, self.body)
+
+
+class MalformedResponseError(ServerError):
+    """The answer is not what the completions API promises (not JSON, fields missing, wrong
+    types, non-finite or positive log-probabilities, tokens that do not spell the candidate)."""
+
+
+class CandidateMissingError(MalformedResponseError):
+    """A candidate's log-probability is not in the answer (e.g. not among the top-N tokens).
+
+    Attributes:
+        candidate: the candidate continuation (e.g. ``" calm"``).
+    """
+
+    def __init__(self, url: str, reason: str, candidate: str) -> None:
+        self.candidate = candidate
+        super().__init__(url, reason)
+
+    def _ctor_args(self) -> tuple[Any, ...]:
+        return (self.url, self.reason, self.candidate)
+
+
+class ServerCapabilityError(ServerError):
+    """The server cannot do what is asked (e.g. multi-token candidates on a server without
+    ``echo``)."""
+
+
+class AdapterUnsupportedError(ServerCapabilityError):
+    """A fine-tuned adapter cannot be put on this server; scoring must stay local."""
+
+
+class AdapterFallbackWarning(InstructMPCWarning, UserWarning):
+    """A fine-tuned adapter could not be put on the server: the L2D now scores locally."""
+
+
+# -- preference store and the closed loop --------------------------------------------------
+class TornLineWarning(InstructMPCWarning, RuntimeWarning):
+    """Emitted when a store is opened whose last line was torn by a crash and is dropped."""
+
+
+class LoopError(L2DError):
+    """Base class of the errors raised by the closed loop."""
+
+
+class LoopInputError(LoopError, InvalidArgumentError):
+    """A bad argument to :meth:`~instructmpc.InstructMPC.act` or :meth:`~instructmpc.InstructMPC.observe`
+    (wrong shape, NaN/inf, a context that is not a ``str``)."""
+
+
+class LoopStateError(LoopError, InvalidArgumentError):
+    """A call out of order, e.g. ``observe`` without a preceding ``act``."""
+
+
+class RunDirMismatchError(LoopError, InvalidArgumentError):
+    """A run directory was written with another scenario set, model or prompt than the loop
+    reopening it: resuming would silently mix two experiments."""
+
+
+class TrainingFailedWarning(InstructMPCWarning, RuntimeWarning):
+    """A DPO round failed; control went on with the previous adapter and the pairs are kept."""
+
+
+# -- applications and tools ----------------------------------------------------------------
+class OutputDirError(InvalidArgumentError):
+    """``--out`` holds a run and neither ``--overwrite`` nor ``--resume`` was given, or
+    ``--resume`` does not match the run there."""
+
+
+class InstructionTooLongError(InvalidArgumentError):
+    """An instruction exceeds the console's length limit.
+
+    Attributes:
+        length: characters sent.
+        limit: the limit (characters).
+    """
+
+    def __init__(self, length: int, limit: int) -> None:
+        self.length = length
+        self.limit = limit
+        super().__init__("text", f"instruction of {length} characters exceeds the limit of {limit}")
+
+
+class TooManySubscribersError(InstructMPCError, RuntimeError):
+    """The limit of simultaneous event streams is reached."""
+
+
+# -- validation helpers ---------------------------------------------------------------------
+def check_int(
+    argument: str,
+    value: object,
+    *,
+    minimum: int | None = 1,
+    maximum: int | None = None,
+    allow_none: bool = False,
+    error: type[_StructuredError] = InvalidArgumentError,
+) -> int | None:
+    """``value`` as an ``int`` if it is a whole number (not a ``bool``) in ``[minimum, maximum]``.
+
+    Raises ``error(argument, message)`` otherwise; ``None`` passes only with ``allow_none``.
+    numpy integers are accepted (and returned as ``int``).
+    """
+    if value is None and allow_none:
+        return None
+    ok = isinstance(value, numbers.Integral) and not isinstance(value, bool)
+    if ok:
+        v = int(value)  # type: ignore[call-overload]
+        ok = (minimum is None or v >= minimum) and (maximum is None or v <= maximum)
+    if not ok:
+        raise error(argument, f"must be {_range_words('an int', minimum, maximum, allow_none)}, got {value!r}")
+    return v
+
+
+def check_real(
+    argument: str,
+    value: object,
+    *,
+    minimum: float | None = None,
+    maximum: float | None = None,
+    strict_minimum: bool = False,
+    error: type[_StructuredError] = InvalidArgumentError,
+) -> float:
+    """``value`` as a finite ``float`` (an int or float, not a ``bool``) in the given range.
+
+    ``strict_minimum`` makes the lower bound exclusive (``> minimum``). Raises
+    ``error(argument, message)`` otherwise (NaN and ±inf included).
+    """
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    if ok:
+        v = float(value)  # type: ignore[arg-type]
+        ok = v == v and v not in (float("inf"), float("-inf"))
+        if ok and minimum is not None:
+            ok = v > minimum if strict_minimum else v >= minimum
+        if ok and maximum is not None:
+            ok = v <= maximum
+    if not ok:
+        low = None if minimum is None else (f"> {minimum}" if strict_minimum else f">= {minimum}")
+        high = None if maximum is None else f"<= {maximum}"
+        bounds = " and ".join(b for b in (low, high) if b)
+        raise error(argument, f"must be a finite number{' ' + bounds if bounds else ''}, got {value!r}")
+    return v
+
+
+def check_bool(argument: str, value: object, *, error: type[_StructuredError] = InvalidArgumentError) -> bool:
+    """``value`` if it is a ``bool``; ``error(argument, message)`` otherwise (no truthiness)."""
+    if not isinstance(value, bool):
+        raise error(argument, f"must be True or False, got {value!r}")
+    return value
+
+
+def _range_words(kind: str, minimum: int | None, maximum: int | None, allow_none: bool) -> str:
+    """``'an int >= 1'``, ``'None or an int in 0..65535'``, ... for the messages of :func:`check_int`."""
+    if minimum is not None and maximum is not None:
+        words = f"{kind} in {minimum}..{maximum}"
+    elif minimum is not None:
+        words = f"{kind} >= {minimum}"
+    elif maximum is not None:
+        words = f"{kind} <= {maximum}"
+    else:
+        words = kind
+    return f"None or {words}" if allow_none else words

@@ -40,7 +40,7 @@ from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from ..l2d.errors import InvalidArgumentError
+from ..errors import InvalidArgumentError
 from .broadcast import Broadcaster, TooManySubscribersError, encode
 from .config import ConsoleConfig
 from .driver import ConsoleDriver, InstructionTooLongError

@@ -12,11 +12,9 @@ import json
 import threading
 from typing import Any
 
+from ..errors import TooManySubscribersError
+
 __all__ = ["Broadcaster", "Subscription", "TooManySubscribersError"]
-
-
-class TooManySubscribersError(RuntimeError):
-    """The limit of simultaneous event streams is reached."""
 
 
 class Subscription:

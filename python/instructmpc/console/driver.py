@@ -36,8 +36,8 @@ from numpy.typing import NDArray
 
 from .._durable import atomic_write_text
 from ..envs import robot as R
+from ..errors import InstructionTooLongError, InvalidArgumentError
 from ..l2d.core import sanitize_context
-from ..l2d.errors import InvalidArgumentError
 from .config import ConsoleConfig
 
 __all__ = ["INITIAL_CONTEXT", "ClosedLoop", "ConsoleDriver", "InstructionTooLongError"]
@@ -45,20 +45,6 @@ __all__ = ["INITIAL_CONTEXT", "ClosedLoop", "ConsoleDriver", "InstructionTooLong
 #: Context in force before the operator sends anything.
 INITIAL_CONTEXT = "No wind reports."
 _CONSOLE_FILE = "console.json"
-
-
-class InstructionTooLongError(InvalidArgumentError):
-    """An instruction exceeds the console's length limit.
-
-    Attributes:
-        length: characters sent.
-        limit: the limit (characters).
-    """
-
-    def __init__(self, length: int, limit: int) -> None:
-        self.length = length
-        self.limit = limit
-        super().__init__("text", f"instruction of {length} characters exceeds the limit of {limit}")
 
 
 class ClosedLoop(Protocol):

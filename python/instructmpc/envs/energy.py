@@ -64,7 +64,7 @@ EVENTS: dict[str, tuple[int, int, float]] = {
 def _positive(name: str, value: float) -> float:
     v = float(value)
     if not (math.isfinite(v) and v > 0):
-        raise InvalidParameterError(f"{name}: must be finite and > 0, got {value!r}")
+        raise InvalidParameterError(name, f"must be finite and > 0, got {value!r}")
     return v
 
 
@@ -153,7 +153,7 @@ def hourly_days(series_30min: Any) -> NDArray[np.float64]:
     """(days, 24) hourly means of a 30-min series that starts at midnight (kW == kWh per hour)."""
     v = np.asarray(series_30min, dtype=np.float64)
     if v.size % (2 * HOURS):
-        raise ShapeError(f"series: length {v.size} is not a whole number of 30-min days")
+        raise ShapeError("series", f"length {v.size} is not a whole number of 30-min days")
     return v.reshape(-1, HOURS, 2).mean(axis=2)
 
 
@@ -189,7 +189,7 @@ class Tariff:
 def event_profile(event: str) -> NDArray[np.float64]:
     """(24,) extra load (kWh per hour) of a context event (:data:`EVENTS`)."""
     if event not in EVENTS:
-        raise InvalidParameterError(f"event: unknown {event!r}, expected one of {sorted(EVENTS)}")
+        raise InvalidParameterError("event", f"unknown {event!r}, expected one of {sorted(EVENTS)}")
     a, b, kw = EVENTS[event]
     out = np.zeros(HOURS)
     out[a:b] = kw
@@ -236,7 +236,7 @@ class RintParams:
         for n in ("capacity_kwh", "max_grid_charge_kw", "max_charge_kw", "max_discharge_kw", "r0"):
             _positive(n, getattr(self, n))
         if not (isinstance(self.substeps, int) and self.substeps >= 1):
-            raise InvalidParameterError(f"substeps: must be an int >= 1, got {self.substeps!r}")
+            raise InvalidParameterError("substeps", f"must be an int >= 1, got {self.substeps!r}")
 
     def ocv(self, x: float) -> float:
         """Open-circuit voltage (V) at SoC ``x``."""
@@ -304,7 +304,7 @@ class RintBattery:
         """
         p = self.params
         if not (math.isfinite(soc) and -1e-9 <= soc <= 1 + 1e-9):
-            raise InvalidParameterError(f"soc: must lie in [0, 1], got {soc!r}")
+            raise InvalidParameterError("soc", f"must lie in [0, 1], got {soc!r}")
         x = min(max(soc, 0.0), 1.0)
         u = 0.0 if not math.isfinite(u) else min(max(u, 0.0), 1.0)
         deficit = max(0.0, load_kwh - pv_kwh)

@@ -9,14 +9,10 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 from .._durable import fsync_dir
-from ..l2d.errors import InvalidArgumentError
+from ..errors import InvalidArgumentError, TornLineWarning
 from .pairs import PreferencePair
 
 __all__ = ["PreferenceStore", "TornLineWarning"]
-
-
-class TornLineWarning(RuntimeWarning):
-    """Emitted when a store is opened whose last line was torn by a crash and is dropped."""
 
 
 class PreferenceStore:

@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._durable import fsync_tree
-from .errors import InvalidArgumentError, ModelLoadError, ScoringError
+from ..errors import InvalidArgumentError, ModelLoadError, ScoringError, SuffixTruncatedWarning
 
 __all__ = [
     "BUNDLED_MODEL_NAME",
@@ -41,11 +41,6 @@ _BUNDLED_FILE = "SmolLM2-135M-Instruct.Q4_1.gguf"
 # Distinct truncated suffixes remembered so each is warned about once; past this many the memory
 # is reset (a run that long has seen the warning anyway).
 _MAX_WARNED_SUFFIXES = 10_000
-
-
-class SuffixTruncatedWarning(UserWarning):
-    """A prompt suffix (the context part) was longer than ``max_suffix_tokens``: its first tokens
-    were dropped before scoring. Emitted once per distinct suffix."""
 
 
 def cache_dir() -> Path:

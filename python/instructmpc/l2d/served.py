@@ -51,7 +51,19 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from .errors import InvalidArgumentError, ScoringError
+from ..errors import (
+    AdapterFallbackWarning,
+    AdapterUnsupportedError,
+    CandidateMissingError,
+    InvalidArgumentError,
+    MalformedResponseError,
+    ServerCapabilityError,
+    ServerError,
+    ServerHTTPError,
+    ServerStartError,
+    ServerTimeoutError,
+    ServerUnreachableError,
+)
 
 __all__ = [
     "AdapterFallbackWarning",
@@ -79,90 +91,6 @@ _API_KEY_ENV = "INSTRUCTMPC_SERVER_API_KEY"
 def is_server_url(model: object) -> bool:
     """``True`` if ``model`` is a string naming an HTTP(S) server (``http://...``, ``https://...``)."""
     return isinstance(model, str) and model.lower().startswith(("http://", "https://"))
-
-
-# -- errors -------------------------------------------------------------------------------
-class ServerError(ScoringError):
-    """A served model could not score: ``ServerError(url, reason)``.
-
-    Attributes:
-        url: the URL of the request that failed.
-        reason: what went wrong, in words.
-    """
-
-    def __init__(self, url: str, reason: str) -> None:
-        self.url = url
-        self.reason = reason
-        text = f"{reason} ({url})"
-        super().__init__(None, text)  # the package's (argument, message) convention
-        self.message = text
-        self.args = (text,)
-
-    def __reduce__(self) -> tuple[Any, ...]:
-        # Rebuilt through the constructor: the OSError-derived subclasses cannot be created
-        # with a bare __new__ (the package's generic unpickler).
-        return (type(self), self._ctor_args())
-
-    def _ctor_args(self) -> tuple[Any, ...]:
-        return (self.url, self.reason)
-
-
-class ServerUnreachableError(ServerError, ConnectionError):
-    """No answer: connection refused, host not found, or the connection kept being reset."""
-
-
-class ServerStartError(ServerUnreachableError):
-    """A server this process started exited or did not answer in time."""
-
-
-class ServerTimeoutError(ServerError, TimeoutError):
-    """The server did not answer within the time-out (after the retries)."""
-
-
-class ServerHTTPError(ServerError):
-    """The server answered with an HTTP error status.
-
-    Attributes:
-        status: the HTTP status code (4xx, 5xx).
-        body: the start of the answer's body (what the server said).
-    """
-
-    def __init__(self, url: str, reason: str, status: int, body: str = "") -> None:
-        self.status = status
-        self.body = body
-        super().__init__(url, reason)
-
-    def _ctor_args(self) -> tuple[Any, ...]:
-        return (self.url, self.reason, self.status, self.body)
-
-
-class MalformedResponseError(ServerError):
-    """The answer is not what the completions API promises (not JSON, fields missing, wrong
-    types, non-finite or positive log-probabilities, tokens that do not spell the candidate)."""
-
-
-class CandidateMissingError(MalformedResponseError):
-    """A candidate's log-probability is not in the answer (e.g. not among the top-N tokens).
-
-    Attributes:
-        candidate: the candidate continuation (e.g. ``" calm"``).
-    """
-
-    def __init__(self, url: str, reason: str, candidate: str) -> None:
-        self.candidate = candidate
-        super().__init__(url, reason)
-
-    def _ctor_args(self) -> tuple[Any, ...]:
-        return (self.url, self.reason, self.candidate)
-
-
-class ServerCapabilityError(ServerError):
-    """The server cannot do what is asked (e.g. multi-token candidates on a server without
-    ``echo``)."""
-
-
-class AdapterUnsupportedError(ServerCapabilityError):
-    """A fine-tuned adapter cannot be put on this server; scoring must stay local."""
 
 
 # -- settings -----------------------------------------------------------------------------
@@ -911,10 +839,6 @@ class ServedBackend:
             )
         scales = [{"id": a.get("id"), "scale": 1.0 if a in match else 0.0} for a in listed if isinstance(a, dict)]
         self._http.call("POST", "/lora-adapters", scales)
-
-
-class AdapterFallbackWarning(UserWarning):
-    """A fine-tuned adapter could not be put on the server: the L2D now scores locally."""
 
 
 def push_adapter(

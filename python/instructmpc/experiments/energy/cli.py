@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from ...l2d.errors import InvalidArgumentError
+from ...errors import OutputDirError
 from ..contexts_energy import EVENT_NAMES, SCENARIO_NAMES, WEATHER
 from .config import LM_METHODS, METHODS, NO_LM_METHODS, EnergyConfig
 from .data import build_data
@@ -61,11 +61,6 @@ OUTPUTS: tuple[str, ...] = (
     "preferences_event.jsonl",
     "adapter",
 )
-
-
-class OutputDirError(InvalidArgumentError):
-    """``--out`` holds a run and neither ``--overwrite`` nor ``--resume`` was given, or
-    ``--resume`` does not match the run there."""
 
 
 def prepare_out(out: Path, state: dict[str, Any], *, overwrite: bool, resume: bool) -> bool:

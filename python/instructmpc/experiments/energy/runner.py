@@ -37,6 +37,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ...envs.energy import RintBattery
+from ...errors import InvalidArgumentError
 from ..contexts_energy import (
     EVENT_NAMES,
     EVENT_TASK,
@@ -201,7 +202,7 @@ class Experiment:
                     pw[WEATHER.index(d.weather[q])] += 1.0
             pw /= pw.sum()
         else:
-            raise ValueError(f"unknown reference {name!r}")
+            raise InvalidArgumentError("references", f"unknown reference {name!r}")
         return np.outer(pw, pe).ravel()
 
     def references(self, show: bool = True) -> dict[str, list[DayResult]]:
