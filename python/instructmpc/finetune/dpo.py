@@ -19,7 +19,8 @@ from typing import Any
 import numpy as np
 
 from .._durable import fsync_dir, fsync_tree
-from ..l2d.errors import InvalidArgumentError, ModelLoadError
+from ..l2d.adapters import ADAPTER_META, latest_adapter, load_adapter
+from ..l2d.errors import InvalidArgumentError
 from ..l2d.hf import _layer_kv
 from .pairs import PreferencePair
 
@@ -33,8 +34,6 @@ __all__ = [
     "load_adapter",
     "save_adapter",
 ]
-
-ADAPTER_META = "instructmpc_adapter.json"
 
 
 @dataclass(frozen=True)
@@ -419,47 +418,3 @@ def save_adapter(backend: Any, directory: str | os.PathLike[str], metadata: dict
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return target
-
-
-def load_adapter(backend: Any, directory: str | os.PathLike[str]) -> dict[str, Any]:
-    """Load a LoRA adapter written by :func:`save_adapter` into ``backend`` (replacing any).
-
-    Returns the adapter's metadata. Raises :class:`ModelLoadError` naming the path if the
-    directory is not a complete adapter.
-    """
-    from peft import LoraConfig, PeftModel, get_peft_model, set_peft_model_state_dict
-    from safetensors.torch import load_file
-
-    path = Path(directory)
-    weights = path / "adapter_model.safetensors"
-    if not (path / "adapter_config.json").is_file() or not weights.is_file():
-        raise ModelLoadError(str(path), "not a complete LoRA adapter directory")
-    try:
-        cfg = LoraConfig.from_pretrained(str(path))
-        model = backend.model
-        if isinstance(model, PeftModel):
-            model = model.unload()  # drop the current adapter, keep the base weights
-        peft_model = get_peft_model(model, cfg)
-        state = load_file(str(weights))
-        res = set_peft_model_state_dict(peft_model, state)
-        unexpected = getattr(res, "unexpected_keys", [])
-        if unexpected:
-            raise ModelLoadError(str(path), f"unexpected adapter keys {unexpected[:3]}")
-    except ModelLoadError:
-        raise
-    except Exception as exc:
-        raise ModelLoadError(str(path), f"{type(exc).__name__}: {exc}") from exc
-    peft_model.eval()
-    backend.model = peft_model
-    backend.invalidate()
-    meta_path = path / ADAPTER_META
-    return json.loads(meta_path.read_text()) if meta_path.exists() else {}
-
-
-def latest_adapter(root: str | os.PathLike[str]) -> Path | None:
-    """The complete adapter directory ``round-NNNN`` with the highest round under ``root``."""
-    r = Path(root)
-    if not r.is_dir():
-        return None
-    done = sorted(p for p in r.glob("round-*") if (p / ADAPTER_META).is_file())
-    return done[-1] if done else None

@@ -497,21 +497,10 @@ class InstructMPC:
 
     def _install_adapter(self, path: Path) -> None:
         """Put a finished round's adapter where scoring happens (the live model, or the server)."""
-        from ..finetune.dpo import load_adapter
+        from ..l2d.adapters import install_adapter
 
-        if not self._served:
-            load_adapter(next(iter(self._modules.values())).backend, path)
-            return
-        from ..l2d.served import push_adapter
-
-        load_adapter(self.train_backend, path)  # the local copy holds the tuned weights
-        first = next(iter(self._modules.values()))
-        where = push_adapter(first, path, self.train_backend)
-        if where == "local":  # the server cannot take it: every module scores locally from now on
-            for m in self._modules.values():
-                m.backend = self.train_backend
-            if self._joint is not None:
-                self._joint.backend = self.train_backend
+        l2ds: list[Any] = [*self._modules.values(), *([] if self._joint is None else [self._joint])]
+        if install_adapter(l2ds, path, train_backend=self.train_backend if self._served else None) == "local":
             self._served = False
 
     def _due(self) -> bool:

@@ -159,7 +159,7 @@ class RunDir:
 
     def rounds(self) -> list[dict[str, Any]]:
         """Metadata of the finished rounds (complete adapter directories), in order."""
-        from ..finetune.dpo import ADAPTER_META
+        from ..l2d.adapters import ADAPTER_META
 
         if not self.adapters.is_dir():
             return []
