@@ -8,6 +8,7 @@ L2D itself (loop paused, so no step runs meanwhile).
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import json
 import time
@@ -24,9 +25,10 @@ pytest.importorskip("httpx")
 from starlette.testclient import TestClient
 
 from instructmpc import LqMpc
-from instructmpc.console import MAX_INSTRUCTION_CHARS, ConsoleConfig, create_app
+from instructmpc.console import MAX_INSTRUCTION_CHARS, ConsoleConfig, create_app, default_run_dir
+from instructmpc.console import server as console_server
 from instructmpc.console.app import MAX_BODY_BYTES, STATIC_DIR
-from instructmpc.console.driver import INITIAL_CONTEXT
+from instructmpc.console.robot_app import INITIAL_CONTEXT
 from instructmpc.envs import robot as R
 from instructmpc.finetune.dpo import DpoSettings
 from instructmpc.l2d.errors import InvalidArgumentError
@@ -123,7 +125,38 @@ def test_config_rejects_bad_values_naming_the_argument() -> None:
             ConsoleConfig(**kw)
         assert err.value.argument == arg
     assert ConsoleConfig().host == "127.0.0.1"  # loopback unless told otherwise
-    assert ConsoleConfig().run_dir == "results/console-run"  # never the committed results/robot store
+
+
+def test_default_run_dir_is_in_the_user_data_directory(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    home, data, xdg = tmp_path / "home", tmp_path / "data", tmp_path / "xdg"
+    monkeypatch.setenv("HOME", str(home))
+    monkeypatch.delenv("INSTRUCTMPC_DATA", raising=False)
+    monkeypatch.delenv("XDG_DATA_HOME", raising=False)
+    fallback = home / ".local" / "share" / "instructmpc" / "console-run"
+    assert default_run_dir() == fallback
+    # read when the config is built: never a path inside a checkout (results/robot/ is committed)
+    assert ConsoleConfig().run_dir == str(fallback) and Path(ConsoleConfig().run_dir).is_absolute()
+    monkeypatch.setenv("XDG_DATA_HOME", "relative/dir")  # the XDG spec: relative paths are ignored
+    assert default_run_dir() == fallback
+    monkeypatch.setenv("XDG_DATA_HOME", str(xdg))
+    assert default_run_dir() == xdg / "instructmpc" / "console-run"
+    monkeypatch.setenv("INSTRUCTMPC_DATA", "")  # empty counts as unset
+    assert default_run_dir() == xdg / "instructmpc" / "console-run"
+    monkeypatch.setenv("INSTRUCTMPC_DATA", str(data))
+    assert default_run_dir() == data / "console-run" == Path(ConsoleConfig().run_dir)
+    assert default_run_dir({"INSTRUCTMPC_DATA": "/srv/im"}) == Path("/srv/im/console-run")
+    assert default_run_dir({"XDG_DATA_HOME": "/x"}) == Path("/x/instructmpc/console-run")
+    # the CLI: its help names the rule, and without --run-dir the config's default is used
+    parser = argparse.ArgumentParser(prog="instructmpc")
+    console_server.register(parser.add_subparsers())
+    seen: list[ConsoleConfig] = []
+    monkeypatch.setattr(console_server, "serve", lambda cfg, log_level: seen.append(cfg) or 0)
+    args = parser.parse_args(["console"])
+    assert args.func(args) == 0 and seen[-1].run_dir == str(data / "console-run")
+    args = parser.parse_args(["console", "--run-dir", str(tmp_path / "mine")])
+    assert args.func(args) == 0 and seen[-1].run_dir == str(tmp_path / "mine")
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices["console"]
+    assert "$INSTRUCTMPC_DATA/console-run" in sub.format_help() and "$XDG_DATA_HOME" in sub.format_help()
 
 
 def test_state_has_the_documented_fields_and_advances(console: Console) -> None:

@@ -1,6 +1,11 @@
 """The operator console: a live web page where a person types instructions for the robot
 closed loop and watches the controller use them (``instructmpc console``; docs/console.md).
 
+Rooms: ``config`` (settings, default run directory), ``apps`` / ``robot_app`` (the plant behind
+a protocol), ``simulation`` (the plant and its classic shadow), ``history`` (instructions),
+``snapshots`` (the live state and its JSON), ``persistence`` (``console.json``), ``driver`` (the
+thread), ``broadcast`` (event fan-out), ``app`` (the Starlette app), ``server`` (the CLI).
+
 Importing this package is light: Starlette and uvicorn load only in :func:`create_app` and
 :func:`serve` (the ``console`` extra).
 """
@@ -9,8 +14,9 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
-from .config import MAX_INSTRUCTION_CHARS, ConsoleConfig
-from .driver import ConsoleDriver, InstructionTooLongError
+from ..errors import InstructionTooLongError
+from .config import MAX_INSTRUCTION_CHARS, ConsoleConfig, default_run_dir
+from .driver import ConsoleDriver
 from .server import register, serve
 
 if TYPE_CHECKING:
@@ -22,6 +28,7 @@ __all__ = [
     "ConsoleDriver",
     "InstructionTooLongError",
     "create_app",
+    "default_run_dir",
     "register",
     "serve",
 ]

@@ -26,26 +26,27 @@ import contextlib
 import json
 import threading
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
 
 from starlette.applications import Starlette
 from starlette.datastructures import MutableHeaders
+from starlette.exceptions import HTTPException
 from starlette.middleware import Middleware
 from starlette.middleware.trustedhost import TrustedHostMiddleware
 from starlette.requests import Request
 from starlette.responses import FileResponse, JSONResponse, Response, StreamingResponse
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
-from starlette.types import ASGIApp, Message, Receive, Scope, Send
+from starlette.types import ASGIApp, ExceptionHandler, Message, Receive, Scope, Send
 
-from ..errors import InvalidArgumentError
-from .broadcast import Broadcaster, TooManySubscribersError, encode
+from ..errors import InstructionTooLongError, InvalidArgumentError, TooManySubscribersError
+from .broadcast import Broadcaster, encode
 from .config import ConsoleConfig
-from .driver import ConsoleDriver, InstructionTooLongError
+from .driver import ConsoleDriver
 
-__all__ = ["MAX_BODY_BYTES", "STATIC_DIR", "create_app"]
+__all__ = ["EXCEPTION_HANDLERS", "MAX_BODY_BYTES", "ROUTES", "STATIC_DIR", "create_app"]
 
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 #: Largest accepted POST body (bytes).
@@ -55,13 +56,6 @@ _CSP = (
     "default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self' data:; "
     "connect-src 'self'; base-uri 'none'; form-action 'self'; frame-ancestors 'none'"
 )
-
-
-class _ApiError(Exception):
-    def __init__(self, status: int, message: str, **extra: Any) -> None:
-        super().__init__(message)
-        self.status = status
-        self.body = {"error": message, **extra}
 
 
 class _TokenBuckets:
@@ -111,36 +105,198 @@ class _SecurityHeaders:
         await self.app(scope, receive, send_with_headers)
 
 
+class _Refused(HTTPException):
+    """A request refused before it reaches the driver (media type, size, JSON, rate): an HTTP
+    status, a message and extra JSON fields of the answer (rendered by :func:`_refused`)."""
+
+    def __init__(self, status_code: int, message: str, headers: dict[str, str] | None = None, **fields: Any) -> None:
+        super().__init__(status_code, message, headers)
+        self.fields = fields
+
+
 async def _json_body(request: Request) -> dict[str, Any]:
+    """The POST body as a JSON object (``application/json``, at most ``MAX_BODY_BYTES``)."""
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if ctype != "application/json":
-        raise _ApiError(415, "the body must be JSON (Content-Type: application/json)")
+        raise _Refused(415, "the body must be JSON (Content-Type: application/json)")
     declared = request.headers.get("content-length")
     if declared is not None and declared.isdigit() and int(declared) > MAX_BODY_BYTES:
-        raise _ApiError(413, f"request body over {MAX_BODY_BYTES} bytes", limit_bytes=MAX_BODY_BYTES)
+        raise _Refused(413, f"request body over {MAX_BODY_BYTES} bytes", limit_bytes=MAX_BODY_BYTES)
     body = bytearray()
     async for chunk in request.stream():
         body += chunk
         if len(body) > MAX_BODY_BYTES:
-            raise _ApiError(413, f"request body over {MAX_BODY_BYTES} bytes", limit_bytes=MAX_BODY_BYTES)
+            raise _Refused(413, f"request body over {MAX_BODY_BYTES} bytes", limit_bytes=MAX_BODY_BYTES)
     try:
         data = json.loads(body)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise _ApiError(400, f"invalid JSON: {exc}") from None
+        raise _Refused(400, f"invalid JSON: {exc}") from None
     if not isinstance(data, dict):
-        raise _ApiError(422, "the body must be a JSON object")
+        raise _Refused(422, "the body must be a JSON object")
     return data
 
 
-def _field(data: dict[str, Any], name: str) -> Any:
+def _limit_rate(request: Request) -> None:
+    """Charges the client address's bucket; 429 (with ``Retry-After``) when it is empty."""
+    buckets: _TokenBuckets = request.app.state.buckets
+    wait = buckets.allow(request.client.host if request.client else "?")
+    if wait > 0:
+        raise _Refused(
+            429, "too many requests", headers={"Retry-After": str(max(1, round(wait)))}, retry_after_s=round(wait, 3)
+        )
+
+
+async def _posted(request: Request, name: str) -> Any:
+    """Field ``name`` of a POST's JSON body, after the rate limit (every POST is limited)."""
+    _limit_rate(request)
+    data = await _json_body(request)
     if name not in data:
-        raise _ApiError(422, f"missing field `{name}`", argument=name)
+        raise _Refused(422, f"missing field `{name}`", argument=name)
     return data[name]
+
+
+def _driver(request: Request) -> ConsoleDriver:
+    driver: ConsoleDriver = request.app.state.driver
+    return driver
+
+
+# -- endpoints ------------------------------------------------------------------------------
+async def index(request: Request) -> Response:
+    """``GET /``: the page."""
+    return FileResponse(STATIC_DIR / "index.html", media_type="text/html; charset=utf-8")
+
+
+async def state(request: Request) -> Response:
+    """``GET /api/state``: the full state."""
+    return JSONResponse(_driver(request).state())
+
+
+async def health(request: Request) -> Response:
+    """``GET /api/health``: status, error, step and episode."""
+    s = _driver(request).state()
+    return JSONResponse({"status": s["status"], "error": s["error"], "t": s["t"], "episode": s["episode"]})
+
+
+async def instruction(request: Request) -> Response:
+    """``POST /api/instruction``: queue an instruction (202 and its history entry)."""
+    entry = _driver(request).submit_instruction(await _posted(request, "text"))
+    return JSONResponse(
+        {"accepted": True, "entry": entry, "applies_from_step": entry["received_step"] + 1}, status_code=202
+    )
+
+
+async def rate(request: Request) -> Response:
+    """``POST /api/rate``: set the control rate."""
+    return JSONResponse({"steps_per_second": _driver(request).set_rate(await _posted(request, "steps_per_second"))})
+
+
+async def pause(request: Request) -> Response:
+    """``POST /api/pause``: pause or resume stepping."""
+    return JSONResponse({"paused": _driver(request).set_paused(await _posted(request, "paused"))})
+
+
+async def radar(request: Request) -> Response:
+    """``POST /api/radar``: turn the radar relay on or off."""
+    return JSONResponse({"enabled": _driver(request).set_radar(await _posted(request, "enabled"))})
+
+
+async def events(request: Request) -> Response:
+    """``GET /api/events``: the server-sent event stream (the full state first, then events)."""
+    driver = _driver(request)
+    broadcaster: Broadcaster = request.app.state.broadcaster
+    sub = broadcaster.subscribe()  # TooManySubscribersError: 503 (exception handler)
+
+    async def stream() -> AsyncIterator[str]:
+        try:
+            yield "retry: 2000\n\n"
+            yield encode({"type": "state", "state": driver.state()})
+            while True:
+                try:
+                    msg = await asyncio.wait_for(sub.queue.get(), _KEEPALIVE_S)
+                except asyncio.TimeoutError:
+                    yield ": keep-alive\n\n"
+                    continue
+                if msg is None:
+                    return
+                if sub.lagged:  # events were dropped: the page re-reads the full state
+                    sub.lagged = False
+                    while not sub.queue.empty():
+                        if sub.queue.get_nowait() is None:
+                            return
+                    yield encode({"type": "resync"})
+                    continue
+                yield msg
+        finally:
+            broadcaster.unsubscribe(sub)
+
+    return StreamingResponse(
+        stream(), media_type="text/event-stream", headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"}
+    )
+
+
+# -- errors -----------------------------------------------------------------------------------
+async def _refused(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, _Refused)
+    return JSONResponse({"error": exc.detail, **exc.fields}, status_code=exc.status_code, headers=exc.headers)
+
+
+async def _too_long(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, InstructionTooLongError)
+    body = {"error": str(exc), "argument": exc.argument, "length": exc.length, "limit": exc.limit}
+    return JSONResponse(body, status_code=413)
+
+
+async def _invalid_argument(request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, InvalidArgumentError)
+    return JSONResponse({"error": str(exc), "argument": exc.argument}, status_code=422)
+
+
+async def _too_many_streams(request: Request, exc: Exception) -> Response:
+    return JSONResponse({"error": str(exc)}, status_code=503)
+
+
+#: Errors -> answers: the refusals above, then the driver's argument errors (its checks name
+#: the argument) and the stream limit. Lookup follows the class hierarchy, so the more specific
+#: InstructionTooLongError (an InvalidArgumentError) gets its 413.
+EXCEPTION_HANDLERS: dict[Any, ExceptionHandler] = {
+    _Refused: _refused,
+    InstructionTooLongError: _too_long,
+    InvalidArgumentError: _invalid_argument,
+    TooManySubscribersError: _too_many_streams,
+}
+
+ROUTES = [
+    Route("/", index),
+    Route("/api/state", state),
+    Route("/api/health", health),
+    Route("/api/events", events),
+    Route("/api/instruction", instruction, methods=["POST"]),
+    Route("/api/rate", rate, methods=["POST"]),
+    Route("/api/pause", pause, methods=["POST"]),
+    Route("/api/radar", radar, methods=["POST"]),
+    Mount("/static", StaticFiles(directory=STATIC_DIR), name="static"),
+]
+
+
+@contextlib.asynccontextmanager
+async def _lifespan(app: Starlette) -> AsyncIterator[None]:
+    """Starts the driver; on shutdown ends the event streams, then stops the driver."""
+    driver: ConsoleDriver = app.state.driver
+    broadcaster: Broadcaster = app.state.broadcaster
+    driver.start()
+    try:
+        yield
+    finally:
+        broadcaster.close()
+        await asyncio.get_running_loop().run_in_executor(None, driver.stop)
 
 
 def create_app(config: ConsoleConfig, driver: ConsoleDriver | None = None) -> Starlette:
     """The console app; its lifespan starts the driver and, on shutdown, ends the event
     streams and stops the driver (which closes the loop).
+
+    ``app.state`` holds ``config``, ``driver``, ``broadcaster`` and the POST rate limiter
+    ``buckets``; the endpoints read them from there.
 
     Args:
         config: console settings (limits, allowed hosts).
@@ -151,118 +307,10 @@ def create_app(config: ConsoleConfig, driver: ConsoleDriver | None = None) -> St
         driver = ConsoleDriver(config, publish=broadcaster.publish)
     else:
         driver.publish = broadcaster.publish
-    buckets = _TokenBuckets(config.instruction_rate, config.instruction_burst)
-
-    def api(
-        handler: Callable[[Request], Awaitable[Response]], limited: bool = False
-    ) -> Callable[[Request], Awaitable[Response]]:
-        async def wrapped(request: Request) -> Response:
-            if limited:
-                wait = buckets.allow(request.client.host if request.client else "?")
-                if wait > 0:
-                    return JSONResponse(
-                        {"error": "too many requests", "retry_after_s": round(wait, 3)},
-                        status_code=429,
-                        headers={"Retry-After": str(max(1, round(wait)))},
-                    )
-            try:
-                return await handler(request)
-            except _ApiError as err:
-                return JSONResponse(err.body, status_code=err.status)
-            except InstructionTooLongError as err:
-                return JSONResponse(
-                    {"error": str(err), "argument": err.argument, "length": err.length, "limit": err.limit},
-                    status_code=413,
-                )
-            except InvalidArgumentError as err:
-                return JSONResponse({"error": str(err), "argument": err.argument}, status_code=422)
-
-        return wrapped
-
-    async def index(request: Request) -> Response:
-        return FileResponse(STATIC_DIR / "index.html", media_type="text/html; charset=utf-8")
-
-    async def state(request: Request) -> Response:
-        return JSONResponse(driver.state())
-
-    async def health(request: Request) -> Response:
-        s = driver.state()
-        return JSONResponse({"status": s["status"], "error": s["error"], "t": s["t"], "episode": s["episode"]})
-
-    async def instruction(request: Request) -> Response:
-        data = await _json_body(request)
-        entry = driver.submit_instruction(_field(data, "text"))
-        return JSONResponse(
-            {"accepted": True, "entry": entry, "applies_from_step": entry["received_step"] + 1}, status_code=202
-        )
-
-    async def rate(request: Request) -> Response:
-        data = await _json_body(request)
-        return JSONResponse({"steps_per_second": driver.set_rate(_field(data, "steps_per_second"))})
-
-    async def pause(request: Request) -> Response:
-        data = await _json_body(request)
-        return JSONResponse({"paused": driver.set_paused(_field(data, "paused"))})
-
-    async def radar(request: Request) -> Response:
-        data = await _json_body(request)
-        return JSONResponse({"enabled": driver.set_radar(_field(data, "enabled"))})
-
-    async def events(request: Request) -> Response:
-        try:
-            sub = broadcaster.subscribe()
-        except TooManySubscribersError as err:
-            return JSONResponse({"error": str(err)}, status_code=503)
-
-        async def stream() -> AsyncIterator[str]:
-            try:
-                yield "retry: 2000\n\n"
-                yield encode({"type": "state", "state": driver.state()})
-                while True:
-                    try:
-                        msg = await asyncio.wait_for(sub.queue.get(), _KEEPALIVE_S)
-                    except asyncio.TimeoutError:
-                        yield ": keep-alive\n\n"
-                        continue
-                    if msg is None:
-                        return
-                    if sub.lagged:  # events were dropped: the page re-reads the full state
-                        sub.lagged = False
-                        while not sub.queue.empty():
-                            if sub.queue.get_nowait() is None:
-                                return
-                        yield encode({"type": "resync"})
-                        continue
-                    yield msg
-            finally:
-                broadcaster.unsubscribe(sub)
-
-        return StreamingResponse(
-            stream(), media_type="text/event-stream", headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"}
-        )
-
-    @contextlib.asynccontextmanager
-    async def lifespan(app: Starlette) -> AsyncIterator[None]:
-        driver.start()
-        try:
-            yield
-        finally:
-            broadcaster.close()
-            await asyncio.get_running_loop().run_in_executor(None, driver.stop)
-
-    routes = [
-        Route("/", index),
-        Route("/api/state", state),
-        Route("/api/health", health),
-        Route("/api/events", events),
-        Route("/api/instruction", api(instruction, limited=True), methods=["POST"]),
-        Route("/api/rate", api(rate, limited=True), methods=["POST"]),
-        Route("/api/pause", api(pause, limited=True), methods=["POST"]),
-        Route("/api/radar", api(radar, limited=True), methods=["POST"]),
-        Mount("/static", StaticFiles(directory=STATIC_DIR), name="static"),
-    ]
     middleware = [Middleware(_SecurityHeaders), Middleware(TrustedHostMiddleware, allowed_hosts=list(config.hosts()))]
-    app = Starlette(routes=routes, middleware=middleware, lifespan=lifespan)
+    app = Starlette(routes=ROUTES, middleware=middleware, lifespan=_lifespan, exception_handlers=EXCEPTION_HANDLERS)
+    app.state.config = config
     app.state.driver = driver
     app.state.broadcaster = broadcaster
+    app.state.buckets = _TokenBuckets(config.instruction_rate, config.instruction_burst)
     return app

@@ -1,21 +1,61 @@
-"""Settings of the operator console (one frozen dataclass, validated on construction)."""
+"""Settings of the operator console (one frozen dataclass, validated on construction) and the
+default run directory."""
 
 from __future__ import annotations
 
 import ipaddress
+import os
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal
 
+from ..errors import InvalidArgumentError, check_int, check_real
 from ..finetune.dpo import DpoSettings
-from ..l2d.errors import InvalidArgumentError
 
-__all__ = ["APPS", "MAX_INSTRUCTION_CHARS", "ConsoleConfig", "is_loopback"]
+__all__ = [
+    "APPS",
+    "DATA_ENV",
+    "DEFAULT_RUN_DIR_RULE",
+    "MAX_INSTRUCTION_CHARS",
+    "ConsoleConfig",
+    "default_run_dir",
+    "is_loopback",
+]
 
 #: Longest instruction accepted by ``POST /api/instruction`` (characters, before sanitizing).
 #: Longer ones get HTTP 413; the page's text box enforces the same limit.
 MAX_INSTRUCTION_CHARS = 500
 #: Plants the console can drive.
 APPS: tuple[str, ...] = ("robot",)
+#: Environment variable naming instructmpc's user data directory (the console's default run
+#: directory is ``console-run`` inside it).
+DATA_ENV = "INSTRUCTMPC_DATA"
+#: How the default run directory is found, in words (the CLI help and the docs say the same).
+DEFAULT_RUN_DIR_RULE = (
+    "$INSTRUCTMPC_DATA/console-run, else $XDG_DATA_HOME/instructmpc/console-run, "
+    "else ~/.local/share/instructmpc/console-run"
+)
+
+
+def default_run_dir(environ: Mapping[str, str] | None = None) -> Path:
+    """The console's default run directory, in the user data directory (never in a checkout).
+
+    ``$INSTRUCTMPC_DATA/console-run`` if that variable is set, else
+    ``$XDG_DATA_HOME/instructmpc/console-run`` if ``XDG_DATA_HOME`` is an absolute path, else
+    ``~/.local/share/instructmpc/console-run``. Empty variables count as unset.
+
+    Args:
+        environ: the environment to read (``None``: ``os.environ``).
+    """
+    env = os.environ if environ is None else environ
+    data = env.get(DATA_ENV)
+    if data:
+        return Path(data).expanduser() / "console-run"
+    xdg = env.get("XDG_DATA_HOME")
+    # the XDG base-directory spec: a relative path in XDG_DATA_HOME is invalid and ignored
+    base = Path(xdg) if xdg and os.path.isabs(xdg) else Path.home() / ".local" / "share"
+    return base / "instructmpc" / "console-run"
 
 
 def is_loopback(host: str) -> bool:
@@ -38,7 +78,8 @@ class ConsoleConfig:
         app: plant to drive (only ``"robot"``).
         model: ``None`` (bundled SmolLM2-135M) or a local checkpoint / ``.gguf`` path.
         run_dir: the closed loop's run directory (pairs, adapters, state; reopening resumes)
-            plus the console's own ``console.json`` (episode costs, instruction history).
+            plus the console's own ``console.json`` (episode costs, instruction history);
+            default :func:`default_run_dir`, read when the config is built.
         steps_per_second: initial control rate (steps/s), changeable at run time.
         seed: wind seed of the first episode (episode ``e`` uses ``[seed, e]``); ``None`` draws
             one from the OS.
@@ -67,7 +108,7 @@ class ConsoleConfig:
     port: int = 8765
     app: str = "robot"
     model: str | None = None
-    run_dir: str = "results/console-run"
+    run_dir: str = field(default_factory=lambda: str(default_run_dir()))
     steps_per_second: float = 4.0
     seed: int | None = None
     threshold: int = 240
@@ -89,8 +130,7 @@ class ConsoleConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.host, str) or not self.host:
             raise InvalidArgumentError("host", f"must be a non-empty string, got {self.host!r}")
-        if not isinstance(self.port, int) or not (0 <= self.port <= 65535):
-            raise InvalidArgumentError("port", f"must be an int in [0, 65535], got {self.port!r}")
+        check_int("port", self.port, minimum=0, maximum=65535)
         if self.app not in APPS:
             raise InvalidArgumentError("app", f"must be one of {APPS}, got {self.app!r}")
         if self.training not in ("background", "inline"):
@@ -105,9 +145,7 @@ class ConsoleConfig:
             "history_size",
             "history_episodes",
         ):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise InvalidArgumentError(name, f"must be a positive int, got {v!r}")
+            check_int(name, getattr(self, name))
         if self.horizon > self.T:
             raise InvalidArgumentError("horizon", f"must be <= T = {self.T}, got {self.horizon}")
         # the scenario library is estimated from windows w_{t..t+k-1} of history episodes, so
@@ -120,25 +158,14 @@ class ConsoleConfig:
             raise InvalidArgumentError(
                 "history_episodes", f"must be >= 50 (every gust direction needs examples), got {self.history_episodes}"
             )
-        if not (0 < self.min_rate <= self.max_rate):
-            raise InvalidArgumentError(
-                "min_rate", f"need 0 < min_rate <= max_rate, got {self.min_rate}, {self.max_rate}"
-            )
-        if not (self.min_rate <= self.steps_per_second <= self.max_rate):
-            raise InvalidArgumentError(
-                "steps_per_second",
-                f"must be in [{self.min_rate}, {self.max_rate}] steps/s, got {self.steps_per_second!r}",
-            )
-        if not (self.instruction_rate > 0):
-            raise InvalidArgumentError("instruction_rate", f"must be > 0 requests/s, got {self.instruction_rate!r}")
-        if self.max_rounds is not None and (
-            not isinstance(self.max_rounds, int) or isinstance(self.max_rounds, bool) or self.max_rounds < 0
-        ):
-            raise InvalidArgumentError("max_rounds", f"must be None or an int >= 0, got {self.max_rounds!r}")
+        check_real("max_rate", self.max_rate, minimum=0.0, strict_minimum=True)
+        check_real("min_rate", self.min_rate, minimum=0.0, strict_minimum=True, maximum=self.max_rate)
+        check_real("steps_per_second", self.steps_per_second, minimum=self.min_rate, maximum=self.max_rate)
+        check_real("instruction_rate", self.instruction_rate, minimum=0.0, strict_minimum=True)
+        check_int("max_rounds", self.max_rounds, minimum=0, allow_none=True)
         if not isinstance(self.dpo, DpoSettings):
             raise InvalidArgumentError("dpo", f"expected a DpoSettings, got {type(self.dpo).__name__}")
-        if self.seed is not None and (not isinstance(self.seed, int) or self.seed < 0):
-            raise InvalidArgumentError("seed", f"must be an int >= 0 or None, got {self.seed!r}")
+        check_int("seed", self.seed, minimum=0, allow_none=True)
 
     def hosts(self) -> tuple[str, ...]:
         """The accepted ``Host`` header names (see ``allowed_hosts``)."""

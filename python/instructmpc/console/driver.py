@@ -1,18 +1,16 @@
-"""The console's driver: a background thread that steps the robot plant in closed loop.
+"""The console's driver: a background thread that steps the app's plant in closed loop.
 
-Each step ``t`` of an episode (``T`` steps, wind seed ``[seed, episode]``):
+Each step ``t`` of an episode (``T`` steps, disturbances drawn with seed ``[seed, episode]``):
 
 1. the context in force is the operator's latest instruction (or, with the radar relay on, the
-   radar report of step ``t``); an instruction received during step ``t - 1`` applies from
-   step ``t`` on;
-2. ``u = loop.act(x, context)`` (``im.InstructMPC``: L2D -> forecast -> MPC), and a shadow
-   classic MPC ``u_c = mpc.act(x_c, 0)`` (ŵ = 0) on its own state ``x_c``;
-3. both states advance under the same disturbance ``w_t``:
-   ``x <- A x + B u + w_t``, ``x_c <- A x_c + B u_c + w_t``; then ``loop.observe(w_t)``.
+   app's scripted report of step ``t``); an instruction received during step ``t - 1``
+   applies from step ``t`` on;
+2. ``u = loop.act(x, context)`` (``im.InstructMPC``: L2D -> forecast -> MPC), then both the
+   loop's plant and its classic-MPC shadow advance under the same ``w_t``
+   (:class:`~.simulation.ShadowedPlant`); then ``loop.observe(w_t)``.
 
-Running costs are ``sum x'Qx + u'Ru`` over the steps taken; when the episode ends the terminal
-cost ``x_T' P x_T`` is added (so a finished episode's cost is the experiment's episode cost),
-``loop.end_episode()`` is called and a new episode starts with the next seed.
+When the episode ends (its cost then includes the terminal cost), ``loop.end_episode()`` is
+called, ``console.json`` is saved and a new episode starts with the next seed.
 
 All loop calls happen on the driver thread; the web app only reads snapshots (under a lock)
 and leaves requests (instruction, rate, pause, radar relay) for the thread to pick up.
@@ -20,31 +18,26 @@ and leaves requests (instruction, rate, pause, radar relay) for the thread to pi
 
 from __future__ import annotations
 
-import json
 import os
 import threading
 import time
 import traceback
-from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from .._durable import atomic_write_text
-from ..envs import robot as R
-from ..errors import InstructionTooLongError, InvalidArgumentError
-from ..l2d.core import sanitize_context
+from ..errors import InstructionTooLongError, check_bool, check_real
+from .apps import ConsoleApp, make_app
 from .config import ConsoleConfig
+from .history import InstructionHistory, clean_instruction
+from .persistence import load_console, save_console
+from .simulation import ShadowedPlant
+from .snapshots import LiveState, full_view, step_view
 
-__all__ = ["INITIAL_CONTEXT", "ClosedLoop", "ConsoleDriver", "InstructionTooLongError"]
-
-#: Context in force before the operator sends anything.
-INITIAL_CONTEXT = "No wind reports."
-_CONSOLE_FILE = "console.json"
+__all__ = ["ClosedLoop", "ConsoleDriver", "InstructionTooLongError"]
 
 
 class ClosedLoop(Protocol):
@@ -64,81 +57,51 @@ class ClosedLoop(Protocol):
     def close(self) -> None: ...
 
 
-@dataclass
-class _Episode:
-    index: int
-    seed: list[int]
-    w: NDArray[np.float64]  # (T, 4)
-    wind: NDArray[np.float64]  # (T, 2)
-    gusts: frozenset[int]
-    radar: list[str]  # (T,) generated reports, one per step
-
-
-def _xy(v: NDArray[np.float64]) -> list[float]:
-    return [round(float(v[0]), 5), round(float(v[1]), 5)]
-
-
 class ConsoleDriver:
-    """Runs the robot closed loop live for the console (see the module docstring).
+    """Runs the app's closed loop live for the console (see the module docstring).
 
     Args:
         config: the console settings.
         publish: called on the driver thread with each event dict (``{"type": "step"|...}``);
             must not block (the web app hands events to per-client queues).
+        app: the plant to drive; ``None`` builds the one ``config.app`` names.
 
     The model loads in the thread (``status`` is ``"loading"`` meanwhile), so the page is
     served at once. :meth:`stop` is idempotent: it ends the thread, finishes the partial
     episode (``end_episode``), saves ``console.json`` and calls ``loop.close()``.
     """
 
-    def __init__(self, config: ConsoleConfig, publish: Callable[[dict[str, Any]], None] | None = None) -> None:
+    def __init__(
+        self,
+        config: ConsoleConfig,
+        publish: Callable[[dict[str, Any]], None] | None = None,
+        app: ConsoleApp | None = None,
+    ) -> None:
         self.config = config
         self.publish = publish or (lambda event: None)
         self.run_dir = Path(config.run_dir)
-        self.env = R.RobotTracking(T=config.T)
-        self._k = config.horizon
-        self._path = self.env.path()  # (T+1, 2) target positions
+        self.app = app if app is not None else make_app(config)
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._closed = False
         self._close_lock = threading.Lock()
-        # requests from the web app (read by the driver thread)
-        self._rate = float(config.steps_per_second)
-        self._paused = False
-        self._radar = False
-        self._pending: dict[str, Any] | None = None
         # loop objects (built on the thread)
         self.loop: ClosedLoop | None = None
-        self.names: tuple[str, ...] = ()
-        self._shadow: Any = None
-        self._P: NDArray[np.float64] = np.zeros((4, 4))
-        # live state (driver thread writes under the lock)
-        self._status = "loading"
-        self._error: str | None = None
-        self._context = INITIAL_CONTEXT
-        self._context_source = "initial"
-        self._history: deque[dict[str, Any]] = deque(maxlen=config.history_size)
-        self._episodes: deque[dict[str, Any]] = deque(maxlen=20)
-        self._next_id = 1
-        self._seed = config.seed
-        self._next_episode = 0
-        self._episode: _Episode | None = None
-        self._t = 0
-        self._steps_total = 0
-        self._x = self.env.x0()
-        self._xc = self.env.x0()
-        self._cost = 0.0
-        self._classic_cost = 0.0
-        self._trail: list[list[float]] = []
-        self._classic_trail: list[list[float]] = []
-        self._probabilities: list[float] = []
-        self._forecast_push = [0.0, 0.0]
-        self._wind_push = [0.0, 0.0]
-        self._learning = {"pairs": 0, "rounds": 0, "training": False}
-        self._measured_rate = 0.0
-        self._step_ms = 0.0
+        self._plant: ShadowedPlant | None = None
+        # live state: the driver thread writes it, requests from the web app leave theirs in it
+        self._live = LiveState(
+            rate=float(config.steps_per_second),
+            context=self.app.initial_context,
+            history=InstructionHistory(config.history_size),
+            seed=config.seed,
+        )
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The scenario names (empty until the model is loaded)."""
+        return self._live.names
 
     # -- lifecycle ------------------------------------------------------------------------
     def start(self) -> None:
@@ -170,10 +133,10 @@ class ConsoleDriver:
             if self._closed:
                 return
             self._closed = True
-        loop = self.loop
+        loop, live = self.loop, self._live
         try:
             # after a failure inside a step the loop may be mid-step: leave its episode open
-            if loop is not None and self._t > 0 and self._status != "error":
+            if loop is not None and live.plant is not None and live.plant.t > 0 and live.status != "error":
                 loop.end_episode()  # the partial episode's open windows become pairs
         finally:
             try:
@@ -188,8 +151,8 @@ class ConsoleDriver:
                     while loop.training_in_progress:
                         loop.close()
                 with self._lock:
-                    if self._status != "error":
-                        self._status = "stopped"
+                    if live.status != "error":
+                        live.status = "stopped"
                 self.publish({"type": "status", "status": "stopped"})
 
     @property
@@ -203,10 +166,10 @@ class ConsoleDriver:
             self._run()
         except BaseException as exc:  # the page must show why control stopped
             with self._lock:
-                self._status = "error"
-                self._error = f"{type(exc).__name__}: {exc}"
+                self._live.status = "error"
+                self._live.error = f"{type(exc).__name__}: {exc}"
             traceback.print_exc()
-            self.publish({"type": "status", "status": "error", "error": self._error})
+            self.publish({"type": "status", "status": "error", "error": self._live.error})
         finally:
             if self._stop.is_set():  # stop() gave up waiting for this thread: close here
                 self._shutdown()
@@ -214,16 +177,17 @@ class ConsoleDriver:
     def _setup(self) -> None:
         import instructmpc as im
 
-        from .._core import LqMpc
-
-        cfg = self.config
-        self._restore()
-        library = R.build_scenario_library(self.env, k=self._k, episodes=cfg.history_episodes, seed=12345)
-        l2d = im.LanguageToDistribution(library, R.ROBOT_TASK, model=cfg.model)
-        mpc = LqMpc(self.env.A, self.env.B, self.env.Q, self.env.R, horizon=self._k)
-        # a separate controller object for the shadow: the loop's own one stays the loop's
-        self._shadow = LqMpc(self.env.A, self.env.B, self.env.Q, self.env.R, horizon=self._k)
-        self._P = np.asarray(self._shadow.P)
+        cfg, app, live = self.config, self.app, self._live
+        saved = load_console(self.run_dir)
+        with self._lock:
+            if saved is not None:
+                live.restore(saved)
+            if live.seed is None:
+                live.seed = int.from_bytes(os.urandom(4), "little")
+        library = app.scenario_library(cfg.history_episodes)
+        l2d = im.LanguageToDistribution(library, app.task, model=cfg.model)
+        mpc = app.controller()
+        self._plant = ShadowedPlant(app)  # the shadow's own controller: the loop's stays the loop's
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.loop = im.InstructMPC(
             mpc,
@@ -235,50 +199,22 @@ class ConsoleDriver:
             training=cfg.training,
             episode_length=cfg.T,
         )
-        self.names = tuple(library.names)
+        names = tuple(library.names)
+        learning = self._learning_state()
         with self._lock:
-            self._probabilities = [1.0 / len(self.names)] * len(self.names)
-            self._learning = self._learning_state()
+            live.names = names
+            live.probabilities = [1.0 / len(names)] * len(names)
+            live.learning = learning
         self._new_episode()
         with self._lock:
-            self._status = "paused" if self._paused else "running"
-        self.publish({"type": "status", "status": self._status})
-
-    def _restore(self) -> None:
-        """Reads ``console.json`` of a previous session in the run directory (if any)."""
-        path = self.run_dir / _CONSOLE_FILE
-        if not path.exists():
-            if self._seed is None:
-                self._seed = int.from_bytes(os.urandom(4), "little")
-            self._next_episode = 0
-            return
-        saved = json.loads(path.read_text())
-        if self._seed is None:
-            self._seed = int(saved["seed"])
-        self._next_episode = int(saved["next_episode"])
-        self._episodes.extend(saved.get("episodes", []))
-        self._history.extend(saved.get("history", []))
-        self._next_id = 1 + max((int(h["id"]) for h in self._history), default=0)
-        # an instruction still waiting for its step when the console stopped applies first now
-        waiting = [h for h in self._history if h.get("status") == "pending"]
-        for h in waiting[:-1]:
-            h["status"] = "superseded"
-        if waiting:
-            self._pending = waiting[-1]
-        if self._history:
-            last = [h for h in self._history if h.get("applied_step") is not None]
-            if last:
-                self._context, self._context_source = last[-1]["text"], "operator"
+            live.status = "paused" if live.paused else "running"
+            status = live.status
+        self.publish({"type": "status", "status": status})
 
     def _save(self) -> None:
         with self._lock:
-            data = {
-                "seed": self._seed,
-                "next_episode": self._next_episode,
-                "episodes": list(self._episodes),
-                "history": list(self._history),
-            }
-        atomic_write_text(self.run_dir / _CONSOLE_FILE, json.dumps(data, indent=1))
+            saved = self._live.saved()
+        save_console(self.run_dir, saved)
 
     # -- requests from the web app (any thread) ---------------------------------------------
     def submit_instruction(self, text: Any) -> dict[str, Any]:
@@ -295,82 +231,58 @@ class ConsoleDriver:
             InvalidArgumentError: ``text`` is not a string or is blank.
             InstructionTooLongError: ``text`` is over the limit.
         """
-        if not isinstance(text, str):
-            raise InvalidArgumentError("text", f"must be a string, got {type(text).__name__}")
-        limit = self.config.max_instruction_chars
-        if len(text) > limit:
-            raise InstructionTooLongError(len(text), limit)
-        clean = sanitize_context(text, limit)
-        if not clean:
-            raise InvalidArgumentError("text", "is empty (after removing control characters and extra spaces)")
+        clean = clean_instruction(text, self.config.max_instruction_chars)
+        live = self._live
         with self._lock:
-            if self._pending is not None:
-                self._pending["status"] = "superseded"
-            entry = {
-                "id": self._next_id,
-                "text": clean,
-                "episode": self._episode.index if self._episode is not None else None,
-                "received_step": self._t,
-                "applied_step": None,
-                "status": "pending",
-                "time": round(time.time(), 3),
-            }
-            self._next_id += 1
-            self._pending = entry
-            self._radar = False  # the operator speaks: the radar relay yields to them
-            self._history.append(entry)
+            s = live.plant
+            entry = live.history.add(clean, s.episode.index if s is not None else None, s.t if s is not None else 0)
+            live.radar = False  # the operator speaks: the radar relay yields to them
             event = {"type": "instruction", "entry": dict(entry)}
         self.publish(event)
         return dict(entry)
 
     def set_rate(self, steps_per_second: Any) -> float:
         """Sets the control rate (steps/s, within ``[config.min_rate, config.max_rate]``)."""
-        lo, hi = self.config.min_rate, self.config.max_rate
-        if (
-            isinstance(steps_per_second, bool)
-            or not isinstance(steps_per_second, (int, float))
-            or not (lo <= steps_per_second <= hi)
-        ):
-            raise InvalidArgumentError(
-                "steps_per_second", f"must be a number in [{lo}, {hi}] steps/s, got {steps_per_second!r}"
-            )
+        rate = check_real(
+            "steps_per_second", steps_per_second, minimum=self.config.min_rate, maximum=self.config.max_rate
+        )
         with self._lock:
-            self._rate = float(steps_per_second)
+            self._live.rate = rate
         self._wake.set()
         self._publish_controls()
-        return self._rate
+        return rate
 
     def set_paused(self, paused: Any) -> bool:
         """Pauses (``True``) or resumes (``False``) stepping."""
-        if not isinstance(paused, bool):
-            raise InvalidArgumentError("paused", f"must be true or false, got {paused!r}")
+        paused = check_bool("paused", paused)
+        live = self._live
         with self._lock:
-            self._paused = paused
-            if self._status in ("running", "paused"):
-                self._status = "paused" if paused else "running"
+            live.paused = paused
+            if live.status in ("running", "paused"):
+                live.status = "paused" if paused else "running"
         self._wake.set()
         self._publish_controls()
         return paused
 
     def set_radar(self, enabled: Any) -> bool:
-        """Turns the radar relay on or off: while on, each step's generated weather report (the
-        scripted context of the experiment) becomes the context; an instruction turns it off."""
-        if not isinstance(enabled, bool):
-            raise InvalidArgumentError("enabled", f"must be true or false, got {enabled!r}")
+        """Turns the radar relay on or off: while on, each step's scripted report (the
+        experiment's generated context) becomes the context; an instruction turns it off."""
+        enabled = check_bool("enabled", enabled)
         with self._lock:
-            self._radar = enabled
+            self._live.radar = enabled
         self._publish_controls()
         return enabled
 
     def _publish_controls(self) -> None:
         """Tells every page about a control change at once (also while paused)."""
+        live = self._live
         with self._lock:
             event = {
                 "type": "controls",
-                "status": self._status,
-                "paused": self._paused,
-                "rate": self._rate,
-                "radar_enabled": self._radar,
+                "status": live.status,
+                "paused": live.paused,
+                "rate": live.rate,
+                "radar_enabled": live.radar,
             }
         self.publish(event)
 
@@ -381,100 +293,37 @@ class ConsoleDriver:
             return {"pairs": 0, "rounds": 0, "training": False}
         return {"pairs": int(loop.pairs), "rounds": int(loop.rounds_done), "training": bool(loop.training_in_progress)}
 
-    def _step_view(self) -> dict[str, Any]:
-        """The per-step part of the state (caller holds the lock)."""
-        ep = self._episode
-        t = self._t
-        return {
-            "status": self._status,
-            "episode": ep.index if ep is not None else None,
-            "t": t,
-            "T": self.config.T,
-            "steps_total": self._steps_total,
-            "position": self._trail[-1] if self._trail else _xy(self._path[0]),
-            "classic_position": self._classic_trail[-1] if self._classic_trail else _xy(self._path[0]),
-            "target": _xy(self._path[min(t, self.config.T)]),
-            "probabilities": list(self._probabilities),
-            "forecast_push": list(self._forecast_push),
-            "wind_push": list(self._wind_push),
-            "gust": ep is not None and (t - 1) in ep.gusts,
-            "context": self._context,
-            "context_source": self._context_source,
-            "radar": ep.radar[t] if ep is not None and t < len(ep.radar) else None,
-            "radar_enabled": self._radar,
-            "cost": round(self._cost, 6),
-            "classic_cost": round(self._classic_cost, 6),
-            **self._learning,
-            "rate": self._rate,
-            "measured_rate": round(self._measured_rate, 3),
-            "step_ms": round(self._step_ms, 2),
-            "paused": self._paused,
-        }
-
     def state(self) -> dict[str, Any]:
         """Everything the page shows, as JSON-ready values.
 
         ``t`` is the number of steps taken in the current episode (the state is ``x_t``); the
-        ``probabilities`` (S,), ``forecast_push`` (the forecast ŵ_t's push on the velocity,
-        m/step², east/north) and ``context`` are those used at step ``t - 1``; positions are in
-        metres (east, north); ``trail``/``classic_trail`` are ``(t+1, 2)``, ``path`` ``(T+1, 2)``.
+        ``probabilities`` (S,), ``forecast_push`` (the forecast ŵ_t's push, as the app draws it)
+        and ``context`` are those used at step ``t - 1``; ``trail``/``classic_trail`` are the
+        page positions of steps ``0..t``, ``path`` those of the reference, steps ``0..T``.
         """
         loop = self.loop
         training = bool(loop.training_in_progress) if loop is not None else False  # live, also when paused
         with self._lock:
-            out = self._step_view()
-            out["training"] = training
-            out.update(
-                {
-                    "scenarios": list(self.names),
-                    "error": self._error,
-                    "trail": list(self._trail),
-                    "classic_trail": list(self._classic_trail),
-                    "path": [_xy(p) for p in self._path],
-                    "gust_steps": sorted(self._episode.gusts) if self._episode is not None else [],
-                    "history": [dict(h) for h in self._history],
-                    "pending": dict(self._pending) if self._pending is not None else None,
-                    "episodes": list(self._episodes),
-                    "threshold": self.config.threshold,
-                    "seed": self._seed,
-                    "run_dir": str(self.run_dir),
-                    "limits": {
-                        "max_instruction_chars": self.config.max_instruction_chars,
-                        "min_rate": self.config.min_rate,
-                        "max_rate": self.config.max_rate,
-                    },
-                }
-            )
-        return out
+            return full_view(self._live, self.app, self.config, str(self.run_dir), training)
 
     # -- the loop -------------------------------------------------------------------------
     def _new_episode(self) -> None:
-        e = self._next_episode
-        seed = [int(self._seed or 0), e]
-        rng = np.random.default_rng(seed)
-        ep = self.env.episode(rng)
-        gen = R.RobotContextGenerator(families=R.TRAIN_FAMILIES, lead_steps=1, distractor_prob=0.0)
-        radar = gen.contexts(ep, rng)
+        plant, live = self._plant, self._live
+        assert plant is not None
+        e = live.next_episode
+        episode = self.app.draw_episode(e, [int(live.seed or 0), e])
+        start = plant.start(episode)
         with self._lock:
-            self._episode = _Episode(e, seed, ep.w, ep.wind, frozenset(ep.gusts), radar)
-            self._next_episode = e + 1
-            self._t = 0
-            self._x = self.env.x0()
-            self._xc = self.env.x0()
-            self._cost = 0.0
-            self._classic_cost = 0.0
-            start = _xy(self._path[0] + self._x[:2])
-            self._trail = [start]
-            self._classic_trail = [start]
-            self._forecast_push = [0.0, 0.0]
-            self._wind_push = [0.0, 0.0]
+            live.plant = start
+            live.next_episode = e + 1
         self.publish({"type": "episode", "episode": e})
 
     def _run(self) -> None:
+        live = self._live
         last = time.monotonic()
         while not self._stop.is_set():
             with self._lock:
-                paused, rate = self._paused, self._rate
+                paused, rate = live.paused, live.rate
             if paused:
                 self._wake.wait(0.5)
                 self._wake.clear()
@@ -486,66 +335,58 @@ class ConsoleDriver:
                 self._wake.clear()
                 continue
             now = time.monotonic()
-            self._measured_rate = 1.0 / max(now - last, 1e-6) if self._steps_total else 0.0
+            live.measured_rate = 1.0 / max(now - last, 1e-6) if live.steps_total else 0.0
             last = now
             self._step()
-            self._step_ms = 1e3 * (time.monotonic() - now)
+            live.step_ms = 1e3 * (time.monotonic() - now)
 
     def _step(self) -> None:
-        loop, ep = self.loop, self._episode
-        assert loop is not None and ep is not None
-        env, t = self.env, self._t
+        loop, plant, live = self.loop, self._plant, self._live
+        assert loop is not None and plant is not None and live.plant is not None
+        s = live.plant
+        ep, t = s.episode, s.t
         applied: dict[str, Any] | None = None
         with self._lock:
-            context, source = self._context, self._context_source
-            if self._radar:
-                context, source = ep.radar[t], "radar"
-            elif self._pending is not None:
-                applied = self._pending
-                self._pending = None
-                context, source = applied["text"], "operator"
-        x, xc = self._x, self._xc
-        u = np.asarray(loop.act(x, context), dtype=np.float64)
+            context, source = live.context, live.context_source
+            if live.radar:
+                context, source = ep.reports[t], "radar"
+            else:
+                applied = live.history.take_pending()
+                if applied is not None:
+                    context, source = applied["text"], "operator"
+        u = np.asarray(loop.act(s.x, context), dtype=np.float64)
         fc = loop.last_forecast
         p = np.asarray(fc.probabilities, dtype=np.float64)
         mean = np.asarray(fc.mean, dtype=np.float64)
-        uc = np.asarray(self._shadow.act(xc, np.zeros((self._k, 4))), dtype=np.float64)
-        w = ep.w[t]
-        stage = env.stage_cost(x, u)
-        stage_c = env.stage_cost(xc, uc)
-        x_next = env.step(x, u, w)
-        xc_next = env.step(xc, uc, w)
-        loop.observe(w)
-        t1 = t + 1
-        ended = t1 >= self.config.T
-        cost = self._cost + stage + (float(x_next @ self._P @ x_next) if ended else 0.0)
-        cost_c = self._classic_cost + stage_c + (float(xc_next @ self._P @ xc_next) if ended else 0.0)
+        nxt = plant.advance(s, u, mean)
+        loop.observe(ep.w[t])
+        ended = plant.ended(nxt)
         learning = self._learning_state()
         with self._lock:
             # the context in force changes together with the probabilities it produced
-            self._context, self._context_source = context, source
+            live.context, live.context_source = context, source
             if applied is not None:
-                applied.update(status="applied", applied_step=t, applied_episode=ep.index)
-            self._x, self._xc, self._t = x_next, xc_next, t1
-            self._steps_total += 1
-            self._cost, self._classic_cost = cost, cost_c
-            self._trail.append(_xy(self._path[t1] + x_next[:2]))
-            self._classic_trail.append(_xy(self._path[t1] + xc_next[:2]))
-            self._probabilities = [round(float(v), 6) for v in p]
-            self._forecast_push = _xy(mean[0, 2:]) if mean.shape[0] else [0.0, 0.0]
-            self._wind_push = _xy(w[2:])
-            self._learning = learning
-            event = {"type": "step", **self._step_view()}
+                InstructionHistory.mark_applied(applied, t, ep.index)
+            live.plant = nxt
+            live.steps_total += 1
+            live.probabilities = [round(float(v), 6) for v in p]
+            live.learning = learning
+            event = {"type": "step", **step_view(live, self.app)}
         if applied is not None:
             self.publish({"type": "applied", "entry": dict(applied)})
         self.publish(event)
         if ended:
             loop.end_episode()
             with self._lock:
-                self._episodes.append(
-                    {"episode": ep.index, "seed": ep.seed, "cost": round(cost, 4), "classic_cost": round(cost_c, 4)}
+                live.episodes.append(
+                    {
+                        "episode": ep.index,
+                        "seed": ep.seed,
+                        "cost": round(nxt.cost, 4),
+                        "classic_cost": round(nxt.classic_cost, 4),
+                    }
                 )
-                self._learning = self._learning_state()
+                live.learning = self._learning_state()
             self._save()
             self._new_episode()
         elif applied is not None:

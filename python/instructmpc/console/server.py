@@ -12,7 +12,7 @@ import sys
 from types import FrameType
 from typing import Any
 
-from .config import APPS, ConsoleConfig, is_loopback
+from .config import APPS, DEFAULT_RUN_DIR_RULE, ConsoleConfig, is_loopback
 
 __all__ = ["register", "serve"]
 
@@ -69,12 +69,15 @@ def _run(args: argparse.Namespace) -> int:
     from ..finetune.dpo import DpoSettings
 
     dpo = DpoSettings() if args.dpo_steps is None else replace(DpoSettings(), max_steps=args.dpo_steps)
+    # no --run-dir: the config's own default (the user data directory, read from the
+    # environment now, not when the parser was built)
+    where = {} if args.run_dir is None else {"run_dir": args.run_dir}
     cfg = ConsoleConfig(
         host=args.host,
         port=args.port,
         app=args.app,
         model=args.model,
-        run_dir=args.run_dir,
+        **where,
         steps_per_second=args.rate,
         seed=args.seed,
         threshold=args.threshold,
@@ -96,7 +99,12 @@ def register(subparsers: Any) -> None:
         "--model", default=None, help="local Hugging Face checkpoint or .gguf (default: bundled SmolLM2-135M)"
     )
     p.add_argument(
-        "--run-dir", default=d.run_dir, help=f"the loop's run directory; reopening resumes (default {d.run_dir})"
+        "--run-dir",
+        default=None,
+        help=(
+            "the loop's run directory; reopening resumes "
+            f"(default {DEFAULT_RUN_DIR_RULE}; here {d.run_dir.replace('%', '%%')})"
+        ),
     )
     p.add_argument(
         "--rate",
