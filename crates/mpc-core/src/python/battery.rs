@@ -1,7 +1,7 @@
 //! Bindings of the battery MPC: `BatteryMpc`, `BatteryPlan`, `BatteryScenarioPlan`. Defaults and
 //! range checks live in `BatteryParams`; this module only converts and forwards.
 
-use crate::battery::{BatteryMpc, BatteryOptions, BatteryParams, BatteryPlan, ScenarioPlan};
+use crate::battery::{BatteryMpc, BatteryOptions, BatteryParams, BatteryPlan, PlanInfo, ScenarioPlan};
 use numpy::{PyArray1, PyArray2};
 use pyo3::prelude::*;
 
@@ -14,73 +14,69 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     Ok(())
 }
 
+/// The status getters shared by both plan classes, read from the class's `info` field. pyo3
+/// takes one `#[pymethods]` block per class, so this writes that block: the shared getters
+/// followed by the class's own `$methods`.
+macro_rules! plan_pymethods {
+    ($class:ident { $($methods:tt)* }) => {
+        #[pymethods]
+        impl $class {
+            /// 'solved', 'almost_solved', 'fallback_shifted' or 'fallback_zero'.
+            #[getter]
+            fn status(&self) -> &'static str {
+                self.info.status.as_str()
+            }
+            /// Clarabel's own status, e.g. 'Solved' or 'MaxIterations'.
+            #[getter]
+            fn solver_status(&self) -> &str {
+                &self.info.solver_status
+            }
+            /// Interior-point iterations of this solve.
+            #[getter]
+            fn iterations(&self) -> u32 {
+                self.info.iterations
+            }
+            /// True when the solver failed and the safe fallback plan was returned.
+            #[getter]
+            fn is_fallback(&self) -> bool {
+                self.info.is_fallback()
+            }
+            $($methods)*
+        }
+    };
+}
+
 /// One plan of :class:`BatteryMpc` over its horizon h (see docs/energy.md).
 #[pyclass(name = "BatteryPlan", module = "instructmpc._core", frozen)]
 pub struct PyBatteryPlan {
+    /// (h,) grid-charging rates in [0, 1] (1 = max_power_kw).
+    #[pyo3(get)]
     u: Py<PyArray1<f64>>,
+    /// (h+1,) planned state of charge x_0..x_h in [0, 1] (x_0 the measured one).
+    #[pyo3(get)]
     soc: Py<PyArray1<f64>>,
+    /// (h,) load deficit served straight from the grid (SoC units), 0 <= g <= max(0, -w_hat).
+    #[pyo3(get)]
     grid_serve: Py<PyArray1<f64>>,
+    /// (h,) spilled surplus (SoC units), >= 0.
+    #[pyo3(get)]
     spill: Py<PyArray1<f64>>,
+    /// The QP objective Σ price (P_max dt u + E_cap g) + λ e + ρ u² at this plan (currency).
+    #[pyo3(get)]
     cost: f64,
-    status: &'static str,
-    solver_status: String,
-    iterations: u32,
+    info: PlanInfo,
 }
 
-#[pymethods]
-impl PyBatteryPlan {
-    /// (h,) grid-charging rates in [0, 1] (1 = max_power_kw).
-    #[getter]
-    fn u(&self, py: Python<'_>) -> Py<PyArray1<f64>> {
-        self.u.clone_ref(py)
-    }
-    /// (h+1,) planned state of charge x_0..x_h in [0, 1] (x_0 the measured one).
-    #[getter]
-    fn soc(&self, py: Python<'_>) -> Py<PyArray1<f64>> {
-        self.soc.clone_ref(py)
-    }
-    /// (h,) load deficit served straight from the grid (SoC units), 0 <= g <= max(0, -w_hat).
-    #[getter]
-    fn grid_serve(&self, py: Python<'_>) -> Py<PyArray1<f64>> {
-        self.grid_serve.clone_ref(py)
-    }
-    /// (h,) spilled surplus (SoC units), >= 0.
-    #[getter]
-    fn spill(&self, py: Python<'_>) -> Py<PyArray1<f64>> {
-        self.spill.clone_ref(py)
-    }
-    /// The QP objective Σ price (P_max dt u + E_cap g) + λ e + ρ u² at this plan (currency).
-    #[getter]
-    fn cost(&self) -> f64 {
-        self.cost
-    }
-    /// 'solved', 'almost_solved', 'fallback_shifted' or 'fallback_zero'.
-    #[getter]
-    fn status(&self) -> &'static str {
-        self.status
-    }
-    /// Clarabel's own status, e.g. 'Solved' or 'MaxIterations'.
-    #[getter]
-    fn solver_status(&self) -> &str {
-        &self.solver_status
-    }
-    /// Interior-point iterations of this solve.
-    #[getter]
-    fn iterations(&self) -> u32 {
-        self.iterations
-    }
-    /// True when the solver failed and the safe fallback plan was returned.
-    #[getter]
-    fn is_fallback(&self) -> bool {
-        self.status.starts_with("fallback")
-    }
+plan_pymethods!(PyBatteryPlan {
     fn __repr__(&self) -> String {
         format!(
             "BatteryPlan(cost={}, status={:?}, solver_status={:?})",
-            self.cost, self.status, self.solver_status
+            self.cost,
+            self.info.status.as_str(),
+            self.info.solver_status
         )
     }
-}
+});
 
 fn to_py_plan(py: Python<'_>, p: BatteryPlan) -> PyBatteryPlan {
     PyBatteryPlan {
@@ -89,9 +85,7 @@ fn to_py_plan(py: Python<'_>, p: BatteryPlan) -> PyBatteryPlan {
         grid_serve: vec1(py, p.grid_serve).unbind(),
         spill: vec1(py, p.spill).unbind(),
         cost: p.cost,
-        status: p.status.as_str(),
-        solver_status: p.solver_status,
-        iterations: p.iterations,
+        info: p.info,
     }
 }
 
@@ -100,88 +94,44 @@ fn to_py_plan(py: Python<'_>, p: BatteryPlan) -> PyBatteryPlan {
 #[pyclass(name = "BatteryScenarioPlan", module = "instructmpc._core", frozen)]
 pub struct PyScenarioPlan {
     scenarios: usize,
+    /// The shared first grid-charging rate u_0 in [0, 1]: the decision to apply now.
+    #[pyo3(get)]
     u0: f64,
+    /// The expected objective Σ_s p_s J_s (currency), p the normalised weights.
+    #[pyo3(get)]
     cost: f64,
+    /// (S,) the normalised weights p (sum 1).
+    #[pyo3(get)]
     weights: Py<PyArray1<f64>>,
+    /// (S, h) per-scenario charging rates in [0, 1]; column 0 is u0 in every row.
+    #[pyo3(get)]
     u: Py<PyArray2<f64>>,
+    /// (S, h+1) per-scenario planned SoC in [0, 1]; column 0 is the measured SoC.
+    #[pyo3(get)]
     soc: Py<PyArray2<f64>>,
+    /// (S, h) per-scenario grid-serve (SoC units), 0 <= g <= max(0, -w_scen).
+    #[pyo3(get)]
     grid_serve: Py<PyArray2<f64>>,
+    /// (S, h) per-scenario spill (SoC units), >= 0.
+    #[pyo3(get)]
     spill: Py<PyArray2<f64>>,
+    /// (S,) per-scenario objective J_s (currency); ``cost == weights @ scenario_costs``.
+    #[pyo3(get)]
     scenario_costs: Py<PyArray1<f64>>,
-    status: &'static str,
-    solver_status: String,
-    iterations: u32,
+    info: PlanInfo,
 }
 
-#[pymethods]
-impl PyScenarioPlan {
-    /// The shared first grid-charging rate u_0 in [0, 1]: the decision to apply now.
-    #[getter]
-    fn u0(&self) -> f64 {
-        self.u0
-    }
-    /// The expected objective Σ_s p_s J_s (currency), p the normalised weights.
-    #[getter]
-    fn cost(&self) -> f64 {
-        self.cost
-    }
-    /// (S,) the normalised weights p (sum 1).
-    #[getter]
-    fn weights(&self, py: Python<'_>) -> Py<PyArray1<f64>> {
-        self.weights.clone_ref(py)
-    }
-    /// (S, h) per-scenario charging rates in [0, 1]; column 0 is u0 in every row.
-    #[getter]
-    fn u(&self, py: Python<'_>) -> Py<PyArray2<f64>> {
-        self.u.clone_ref(py)
-    }
-    /// (S, h+1) per-scenario planned SoC in [0, 1]; column 0 is the measured SoC.
-    #[getter]
-    fn soc(&self, py: Python<'_>) -> Py<PyArray2<f64>> {
-        self.soc.clone_ref(py)
-    }
-    /// (S, h) per-scenario grid-serve (SoC units), 0 <= g <= max(0, -w_scen).
-    #[getter]
-    fn grid_serve(&self, py: Python<'_>) -> Py<PyArray2<f64>> {
-        self.grid_serve.clone_ref(py)
-    }
-    /// (S, h) per-scenario spill (SoC units), >= 0.
-    #[getter]
-    fn spill(&self, py: Python<'_>) -> Py<PyArray2<f64>> {
-        self.spill.clone_ref(py)
-    }
-    /// (S,) per-scenario objective J_s (currency); ``cost == weights @ scenario_costs``.
-    #[getter]
-    fn scenario_costs(&self, py: Python<'_>) -> Py<PyArray1<f64>> {
-        self.scenario_costs.clone_ref(py)
-    }
-    /// 'solved', 'almost_solved', 'fallback_shifted' or 'fallback_zero'.
-    #[getter]
-    fn status(&self) -> &'static str {
-        self.status
-    }
-    /// Clarabel's own status, e.g. 'Solved' or 'MaxIterations'.
-    #[getter]
-    fn solver_status(&self) -> &str {
-        &self.solver_status
-    }
-    /// Interior-point iterations of this solve.
-    #[getter]
-    fn iterations(&self) -> u32 {
-        self.iterations
-    }
-    /// True when the solver failed and the safe fallback plan was returned.
-    #[getter]
-    fn is_fallback(&self) -> bool {
-        self.status.starts_with("fallback")
-    }
+plan_pymethods!(PyScenarioPlan {
     fn __repr__(&self) -> String {
         format!(
             "BatteryScenarioPlan(u0={}, cost={}, scenarios={}, status={:?})",
-            self.u0, self.cost, self.scenarios, self.status
+            self.u0,
+            self.cost,
+            self.scenarios,
+            self.info.status.as_str()
         )
     }
-}
+});
 
 fn to_py_scenario_plan(py: Python<'_>, p: ScenarioPlan) -> PyScenarioPlan {
     let (s, h) = (p.scenarios, p.horizon);
@@ -195,9 +145,7 @@ fn to_py_scenario_plan(py: Python<'_>, p: ScenarioPlan) -> PyScenarioPlan {
         grid_serve: mat2(py, p.grid_serve, s, h).unbind(),
         spill: mat2(py, p.spill, s, h).unbind(),
         scenario_costs: vec1(py, p.scenario_costs).unbind(),
-        status: p.status.as_str(),
-        solver_status: p.solver_status,
-        iterations: p.iterations,
+        info: p.info,
     }
 }
 
