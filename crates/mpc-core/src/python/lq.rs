@@ -46,37 +46,25 @@ fn solve_dare<'py>(
     Ok(dmatrix(py, &p))
 }
 
-/// One closed-loop episode of `LqMpc.rollout`.
+/// One closed-loop episode of :meth:`LqMpc.rollout`.
 #[pyclass(name = "RolloutResult", module = "instructmpc._core", frozen)]
 pub struct RolloutResult {
+    /// (T+1, n) states x_0..x_T.
+    #[pyo3(get)]
     states: Py<PyArray2<f64>>,
+    /// (T, m) inputs u_0..u_{T-1}.
+    #[pyo3(get)]
     inputs: Py<PyArray2<f64>>,
+    /// (T,) stage costs x_t'Qx_t + u_t'Ru_t.
+    #[pyo3(get)]
     stage_costs: Py<PyArray1<f64>>,
+    /// Sum of the stage costs plus the terminal cost x_T'Px_T.
+    #[pyo3(get)]
     total_cost: f64,
 }
 
 #[pymethods]
 impl RolloutResult {
-    /// (T+1, n) states x_0..x_T.
-    #[getter]
-    fn states(&self, py: Python<'_>) -> Py<PyArray2<f64>> {
-        self.states.clone_ref(py)
-    }
-    /// (T, m) inputs u_0..u_{T-1}.
-    #[getter]
-    fn inputs(&self, py: Python<'_>) -> Py<PyArray2<f64>> {
-        self.inputs.clone_ref(py)
-    }
-    /// (T,) stage costs x_t'Qx_t + u_t'Ru_t.
-    #[getter]
-    fn stage_costs(&self, py: Python<'_>) -> Py<PyArray1<f64>> {
-        self.stage_costs.clone_ref(py)
-    }
-    /// Sum of the stage costs plus the terminal cost x_T'Px_T.
-    #[getter]
-    fn total_cost(&self) -> f64 {
-        self.total_cost
-    }
     fn __repr__(&self) -> String {
         format!("RolloutResult(total_cost={})", self.total_cost)
     }

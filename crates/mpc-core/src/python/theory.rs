@@ -61,8 +61,10 @@ fn lengths_arg(obj: &Bound<'_, PyAny>) -> PyResult<Vec<usize>> {
 /// The affine L2D is ``ŵ_{t+j|t} = Σ_i φ_{t,i} θ[i, j, :]`` with θ of shape (p, k, n).
 #[pyclass(name = "TheoryCore", module = "instructmpc._core", frozen)]
 pub struct TheoryCore {
-    /// The Python controller object (returned by `.mpc`) and its shared Rust value.
+    /// The :class:`LqMpc` whose gains this core uses (the same object every time).
+    #[pyo3(get)]
     mpc: Py<PyLqMpc>,
+    /// That controller's Rust value, shared with it.
     inner: Arc<LqMpc>,
 }
 
@@ -100,11 +102,6 @@ impl TheoryCore {
         }
     }
 
-    /// The :class:`LqMpc` whose gains this core uses (the same object every time).
-    #[getter]
-    fn mpc(&self, py: Python<'_>) -> Py<PyLqMpc> {
-        self.mpc.clone_ref(py)
-    }
     /// Prediction horizon k (steps).
     #[getter]
     fn horizon(&self) -> usize {
