@@ -1,5 +1,6 @@
-//! The one error type of the crate. Each variant maps to its own Python exception class
-//! (see `python/errors.rs`); input errors name the offending argument.
+//! The one error type of the crate and the input checks shared by its modules. Each variant
+//! maps to its own Python exception class (the `From<MpcError> for PyErr` of
+//! `python/convert.rs`); input errors name the offending argument.
 
 use thiserror::Error;
 
@@ -72,6 +73,31 @@ impl MpcError {
     }
 }
 
+/// Fails with `Shape` naming `arg` unless a flat row-major buffer of `actual` values holds the
+/// `dims` it must have (their product). The message spells the layout and, unless `meaning` is
+/// empty, what the dims are: "expected 10x4 = 40 values (T x n), got 39".
+pub fn check_len(arg: &str, actual: usize, dims: &[usize], meaning: &str) -> Result<()> {
+    let expected: usize = dims.iter().product();
+    if actual == expected {
+        return Ok(());
+    }
+    let layout = dims.iter().map(|d| d.to_string()).collect::<Vec<_>>().join("x");
+    let total = if dims.len() > 1 {
+        format!(" = {expected}")
+    } else {
+        String::new()
+    };
+    let meaning = if meaning.is_empty() {
+        String::new()
+    } else {
+        format!(" ({meaning})")
+    };
+    Err(MpcError::shape(
+        arg,
+        format!("expected {layout}{total} values{meaning}, got {actual}"),
+    ))
+}
+
 /// Fails with `Overflow` naming `what` if a computed value is not finite.
 pub fn check_result(what: &str, values: &[f64]) -> Result<()> {
     if values.iter().fold(true, |ok, v| ok & v.is_finite()) {
@@ -106,4 +132,26 @@ pub fn check_finite(arg: &str, values: &[f64]) -> Result<()> {
         arg: arg.to_string(),
         index,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn check_len_names_the_argument_and_spells_the_layout() {
+        assert_eq!(check_len("w", 40, &[10, 4], "T x n"), Ok(()));
+        assert_eq!(
+            check_len("w", 39, &[10, 4], "T x n").unwrap_err().to_string(),
+            "w: expected 10x4 = 40 values (T x n), got 39"
+        );
+        assert_eq!(
+            check_len("prices", 23, &[24], "the horizon h").unwrap_err().to_string(),
+            "prices: expected 24 values (the horizon h), got 23"
+        );
+        assert_eq!(
+            check_len("B", 5, &[2, 3], "").unwrap_err().to_string(),
+            "B: expected 2x3 = 6 values, got 5"
+        );
+    }
 }

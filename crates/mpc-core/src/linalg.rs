@@ -3,16 +3,11 @@
 
 use nalgebra::DMatrix;
 
-use crate::error::{check_finite, MpcError, Result};
+use crate::error::{check_finite, check_len, Result};
 
 /// Builds an `rows x cols` matrix from a row-major slice; checks the length and finiteness.
 pub fn from_row_major(arg: &str, data: &[f64], rows: usize, cols: usize) -> Result<DMatrix<f64>> {
-    if data.len() != rows * cols {
-        return Err(MpcError::shape(
-            arg,
-            format!("expected {rows}x{cols} = {} values, got {}", rows * cols, data.len()),
-        ));
-    }
+    check_len(arg, data.len(), &[rows, cols], "")?;
     check_finite(arg, data)?;
     Ok(DMatrix::from_row_slice(rows, cols, data))
 }

@@ -7,7 +7,7 @@
 
 use nalgebra::DMatrix;
 
-use crate::error::{check_finite, check_result, MpcError, Result};
+use crate::error::{check_finite, check_len, check_result, MpcError, Result};
 use crate::linalg::{dot, symmetrize, to_row_major};
 use crate::riccati::solve_dare;
 
@@ -153,24 +153,14 @@ impl LqMpc {
 
     /// The MPC input at state `x` (n,) with predictions `w_hat` (h x n row-major, 0 <= h <= k).
     pub fn act(&self, x: &[f64], w_hat: &[f64], h: usize) -> Result<Vec<f64>> {
-        if x.len() != self.n {
-            return Err(MpcError::shape(
-                "x",
-                format!("expected length {}, got {}", self.n, x.len()),
-            ));
-        }
+        check_len("x", x.len(), &[self.n], "state dimension n")?;
         if h > self.horizon {
             return Err(MpcError::shape(
                 "w_hat",
                 format!("has {h} rows, more than the horizon {}", self.horizon),
             ));
         }
-        if w_hat.len() != h * self.n {
-            return Err(MpcError::shape(
-                "w_hat",
-                format!("expected {h}x{} values, got {}", self.n, w_hat.len()),
-            ));
-        }
+        check_len("w_hat", w_hat.len(), &[h, self.n], "h x n")?;
         check_finite("x", x)?;
         check_finite("w_hat", w_hat)?;
         let mut u = vec![0.0; self.m];

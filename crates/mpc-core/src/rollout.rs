@@ -6,7 +6,7 @@
 
 use rayon::prelude::*;
 
-use crate::error::{check_finite, check_finite_at, check_result, MpcError, Result};
+use crate::error::{check_finite, check_finite_at, check_len, check_result, MpcError, Result};
 use crate::fixed_kernel::fixed_episode;
 use crate::linalg::{gemv_acc, quad_form};
 use crate::lq_mpc::LqMpc;
@@ -27,24 +27,12 @@ pub struct Rollout {
 impl LqMpc {
     fn check_episode(&self, x0: &[f64], w: &[f64], w_hat: Option<&[f64]>, steps: usize) -> Result<()> {
         let (n, k) = (self.n, self.horizon);
-        if x0.len() != n {
-            return Err(MpcError::shape("x0", format!("expected length {n}, got {}", x0.len())));
-        }
-        if w.len() != steps * n {
-            return Err(MpcError::shape(
-                "w",
-                format!("expected {steps}x{n} values, got {}", w.len()),
-            ));
-        }
+        check_len("x0", x0.len(), &[n], "state dimension n")?;
+        check_len("w", w.len(), &[steps, n], "T x n")?;
         check_finite("x0", x0)?;
         check_finite("w", w)?;
         if let Some(w_hat) = w_hat {
-            if w_hat.len() != steps * k * n {
-                return Err(MpcError::shape(
-                    "w_hat",
-                    format!("expected {steps}x{k}x{n} values, got {}", w_hat.len()),
-                ));
-            }
+            check_len("w_hat", w_hat.len(), &[steps, k, n], "T x k x n")?;
             check_finite("w_hat", w_hat)?;
         }
         Ok(())
@@ -144,24 +132,9 @@ impl LqMpc {
         threads: Option<usize>,
     ) -> Result<Vec<f64>> {
         let (n, k) = (self.n, self.horizon);
-        if x0.len() != episodes * n {
-            return Err(MpcError::shape(
-                "x0",
-                format!("expected {episodes}x{n} values, got {}", x0.len()),
-            ));
-        }
-        if w.len() != episodes * steps * n {
-            return Err(MpcError::shape(
-                "w",
-                format!("expected {episodes}x{steps}x{n} values, got {}", w.len()),
-            ));
-        }
-        if w_hat.len() != episodes * steps * k * n {
-            return Err(MpcError::shape(
-                "w_hat",
-                format!("expected {episodes}x{steps}x{k}x{n} values, got {}", w_hat.len()),
-            ));
-        }
+        check_len("x0", x0.len(), &[episodes, n], "E x n")?;
+        check_len("w", w.len(), &[episodes, steps, n], "E x T x n")?;
+        check_len("w_hat", w_hat.len(), &[episodes, steps, k, n], "E x T x k x n")?;
         // Each episode checks its own slices inside the parallel map: a serial scan of a large
         // batch (w_hat is E*T*k*n values) would cap the speed-up of the threads.
         let run = || -> Result<Vec<f64>> {
@@ -240,18 +213,8 @@ impl LqMpc {
     /// `rollout(...).total_cost - optimal_cost(...)` for every x0.
     pub fn regret_terms(&self, w: &[f64], w_hat: &[f64], steps: usize) -> Result<Vec<f64>> {
         let (n, k) = (self.n, self.horizon);
-        if w.len() != steps * n {
-            return Err(MpcError::shape(
-                "w",
-                format!("expected {steps}x{n} values, got {}", w.len()),
-            ));
-        }
-        if w_hat.len() != steps * k * n {
-            return Err(MpcError::shape(
-                "w_hat",
-                format!("expected {steps}x{k}x{n} values, got {}", w_hat.len()),
-            ));
-        }
+        check_len("w", w.len(), &[steps, n], "T x n")?;
+        check_len("w_hat", w_hat.len(), &[steps, k, n], "T x k x n")?;
         check_finite("w", w)?;
         check_finite("w_hat", w_hat)?;
         let v = self.future_sums(w, steps);

@@ -19,7 +19,7 @@
 
 use rayon::prelude::*;
 
-use crate::error::{check_finite, MpcError, Result};
+use crate::error::{check_finite, check_len, MpcError, Result};
 use crate::linalg::{gemv_acc, quad_form};
 use crate::lq_mpc::LqMpc;
 
@@ -91,12 +91,7 @@ impl LqMpc {
     /// "future-disturbance" term of the offline optimum, from which `ψ_t = v_t − Σ_j M_j ŵ_{t+j|t}`.
     pub fn disturbance_sums(&self, w: &[f64], steps: usize) -> Result<Vec<f64>> {
         let n = self.n;
-        if w.len() != steps * n {
-            return Err(MpcError::shape(
-                "w",
-                format!("expected {steps}x{n} values, got {}", w.len()),
-            ));
-        }
+        check_len("w", w.len(), &[steps, n], "T x n")?;
         check_finite("w", w)?;
         let mut v = vec![0.0; (steps + 1) * n];
         for t in (0..steps).rev() {
@@ -205,24 +200,11 @@ impl LqMpc {
                 format!("must have 1..={k} rows (the horizon), got {h}"),
             ));
         }
-        if w_window.len() != h * n {
-            return Err(MpcError::shape(
-                "w_window",
-                format!("expected {h}x{n} values, got {}", w_window.len()),
-            ));
-        }
+        check_len("w_window", w_window.len(), &[h, n], "h x n")?;
         if p == 0 {
             return Err(MpcError::shape("phi", "must have at least one feature"));
         }
-        if theta.len() != p * k * n {
-            return Err(MpcError::shape(
-                "theta",
-                format!(
-                    "expected {p}x{k}x{n} values (features x horizon x n), got {}",
-                    theta.len()
-                ),
-            ));
-        }
+        check_len("theta", theta.len(), &[p, k, n], "features x horizon x n")?;
         check_finite("w_window", w_window)?;
         check_finite("phi", phi)?;
         check_finite("theta", theta)?;
@@ -255,24 +237,9 @@ impl LqMpc {
         if p == 0 {
             return Err(MpcError::shape("phi", "must have at least one feature"));
         }
-        if w.len() != steps * n {
-            return Err(MpcError::shape(
-                "w",
-                format!("expected {steps}x{n} values, got {}", w.len()),
-            ));
-        }
-        if phi.len() != steps * p {
-            return Err(MpcError::shape(
-                "phi",
-                format!("expected {steps}x{p} values, got {}", phi.len()),
-            ));
-        }
-        if theta0.len() != p * k * n {
-            return Err(MpcError::shape(
-                "theta0",
-                format!("expected {p}x{k}x{n} values, got {}", theta0.len()),
-            ));
-        }
+        check_len("w", w.len(), &[steps, n], "T x n")?;
+        check_len("phi", phi.len(), &[steps, p], "T x p")?;
+        check_len("theta0", theta0.len(), &[p, k, n], "p x k x n")?;
         if !(radius.is_finite() && radius > 0.0) {
             return Err(MpcError::param(
                 "radius",
@@ -499,18 +466,8 @@ impl LqMpc {
                 format!("must have 1..={k} rows (the horizon), got {h}"),
             ));
         }
-        if w_window.len() != h * n {
-            return Err(MpcError::shape(
-                "w_window",
-                format!("expected {h}x{n} values, got {}", w_window.len()),
-            ));
-        }
-        if w_hat.len() != h * n {
-            return Err(MpcError::shape(
-                "w_hat",
-                format!("expected {h}x{n} values (the rows of w_window), got {}", w_hat.len()),
-            ));
-        }
+        check_len("w_window", w_window.len(), &[h, n], "h x n")?;
+        check_len("w_hat", w_hat.len(), &[h, n], "h x n, the rows of w_window")?;
         check_finite("w_window", w_window)?;
         check_finite("w_hat", w_hat)?;
         let mut grad = vec![0.0; h * n];
@@ -536,18 +493,8 @@ impl LqMpc {
         threads: Option<usize>,
     ) -> Result<Vec<OnlineRun>> {
         let n = self.n;
-        if w.len() != episodes * steps * n {
-            return Err(MpcError::shape(
-                "w",
-                format!("expected {episodes}x{steps}x{n} values, got {}", w.len()),
-            ));
-        }
-        if phi.len() != episodes * steps * p {
-            return Err(MpcError::shape(
-                "phi",
-                format!("expected {episodes}x{steps}x{p} values, got {}", phi.len()),
-            ));
-        }
+        check_len("w", w.len(), &[episodes, steps, n], "E x T x n")?;
+        check_len("phi", phi.len(), &[episodes, steps, p], "E x T x p")?;
         if episodes > 0 {
             self.check_online(&w[..steps * n], &phi[..steps * p], p, steps, theta0, radius, grad_bound)?;
         }
@@ -583,12 +530,7 @@ impl LqMpc {
     /// for t + k ≤ T − 1 and 0 at the end of the episode. Layouts: w (T x n), phi_norms (T).
     pub fn tailored_loss_discrepancy(&self, w: &[f64], phi_norms: &[f64], steps: usize) -> Result<Vec<f64>> {
         let (n, k) = (self.n, self.horizon);
-        if phi_norms.len() != steps {
-            return Err(MpcError::shape(
-                "phi_norms",
-                format!("expected {steps} values, got {}", phi_norms.len()),
-            ));
-        }
+        check_len("phi_norms", phi_norms.len(), &[steps], "T")?;
         check_finite("phi_norms", phi_norms)?;
         let v = self.disturbance_sums(w, steps)?;
         let mut out = vec![0.0; steps];
@@ -624,12 +566,14 @@ impl LqMpc {
     /// `ψ̂' H ψ̂` of a window with explicit predictions (h x n each), for cross-checks.
     pub fn tailored_window_loss(&self, w_window: &[f64], w_hat: &[f64], h: usize) -> Result<f64> {
         let n = self.n;
-        if h > self.horizon || w_window.len() != h * n || w_hat.len() != h * n {
+        if h > self.horizon {
             return Err(MpcError::shape(
                 "w_window",
-                format!("w_window and w_hat must both be {h}x{n} with h <= {}", self.horizon),
+                format!("has {h} rows, more than the horizon {}", self.horizon),
             ));
         }
+        check_len("w_window", w_window.len(), &[h, n], "h x n")?;
+        check_len("w_hat", w_hat.len(), &[h, n], "h x n")?;
         let mut psi = vec![0.0; n];
         for j in 0..h {
             let e: Vec<f64> = (0..n).map(|l| w_window[j * n + l] - w_hat[j * n + l]).collect();

@@ -2,7 +2,7 @@
 //! before any solver is touched.
 
 use super::mpc::BatteryMpc;
-use crate::error::{check_finite, MpcError, Result};
+use crate::error::{check_finite, check_len, MpcError, Result};
 
 impl BatteryMpc {
     fn check_soc(soc: f64) -> Result<()> {
@@ -15,12 +15,7 @@ impl BatteryMpc {
 
     fn check_prices(&self, prices: &[f64]) -> Result<()> {
         let h = self.horizon();
-        if prices.len() != h {
-            return Err(MpcError::shape(
-                "prices",
-                format!("has length {}, expected the horizon {h}", prices.len()),
-            ));
-        }
+        check_len("prices", prices.len(), &[h], "the horizon h")?;
         check_finite("prices", prices)
     }
 
@@ -28,12 +23,7 @@ impl BatteryMpc {
     pub fn check_inputs(&self, soc: f64, w_hat: &[f64], prices: &[f64]) -> Result<()> {
         let h = self.horizon();
         Self::check_soc(soc)?;
-        if w_hat.len() != h {
-            return Err(MpcError::shape(
-                "w_hat",
-                format!("has length {}, expected the horizon {h}", w_hat.len()),
-            ));
-        }
+        check_len("w_hat", w_hat.len(), &[h], "the horizon h")?;
         self.check_prices(prices)?;
         check_finite("w_hat", w_hat)?;
         Ok(())
@@ -57,21 +47,8 @@ impl BatteryMpc {
                 "has no scenarios (S = 0); at least one is needed",
             ));
         }
-        if w_scen.len() != scenarios * h {
-            return Err(MpcError::shape(
-                "w_scen",
-                format!("has {} values, expected S x h = {scenarios} x {h}", w_scen.len()),
-            ));
-        }
-        if weights.len() != scenarios {
-            return Err(MpcError::shape(
-                "weights",
-                format!(
-                    "has length {}, expected the number of scenarios S = {scenarios}",
-                    weights.len()
-                ),
-            ));
-        }
+        check_len("w_scen", w_scen.len(), &[scenarios, h], "S x h")?;
+        check_len("weights", weights.len(), &[scenarios], "the number of scenarios S")?;
         self.check_prices(prices)?;
         check_finite("w_scen", w_scen)?;
         check_finite("weights", weights)?;
