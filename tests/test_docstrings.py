@@ -1,11 +1,14 @@
 """Every public name of ``instructmpc`` (its ``__all__``) and every public method and property of
 the Rust binding classes carries a docstring at runtime, so ``help(im.LqMpc.rollout)`` tells a
-user the arguments, shapes, units and errors."""
+user the arguments, shapes, units and errors; and ``_core.pyi`` carries those same docstrings
+(the Rust ``///`` comments are their one source, ``scripts/sync_core_stub_docs.py`` copies them)."""
 
 from __future__ import annotations
 
+import importlib.util
 import inspect
 import types
+from pathlib import Path
 
 import pytest
 
@@ -50,3 +53,42 @@ def test_methods_document_arguments_shapes_and_errors_at_runtime() -> None:
     for word in ("(S, h)", "weights", "currency per kWh", "Raises", "NonFiniteError"):
         assert word in scen, (word, scen)
     assert _doc(_core.solve_dare) and "Raises" in _doc(_core.solve_dare)
+
+
+def _stub_sync() -> types.ModuleType:
+    path = Path(__file__).resolve().parents[1] / "scripts" / "sync_core_stub_docs.py"
+    spec = importlib.util.spec_from_file_location("sync_core_stub_docs", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_stub_docstrings_are_the_runtime_ones() -> None:
+    sync = _stub_sync()
+    stale = sync.first_mismatch(sync.STUB.read_text(encoding="utf-8"), _core)
+    assert stale is None, f"_core.pyi: the docstring of {stale} is stale; run python scripts/sync_core_stub_docs.py"
+
+
+def test_stub_sync_names_the_first_stale_docstring_and_rewrites_it() -> None:
+    sync = _stub_sync()
+    class_doc = sync.render(inspect.cleandoc(_doc(_core.BatteryPlan)), "    ")
+    stub = (
+        "class BatteryPlan:\n"
+        f"    {class_doc}\n\n"
+        "    def __new__(cls) -> BatteryPlan:\n"
+        '        """A constructor docstring pyo3 never shows."""\n'
+        "    @property\n"
+        "    def cost(self) -> float: ...\n"
+        "    @property\n"
+        "    def status(self) -> str:\n"
+        '        """stale"""\n'
+    )
+    assert sync.first_mismatch(stub, _core) == "BatteryPlan.__new__"
+    synced = sync.synced(stub, _core)
+    assert sync.first_mismatch(synced, _core) is None
+    assert "def __new__(cls) -> BatteryPlan: ...\n" in synced
+    assert sync.render(inspect.cleandoc(_doc(_core.BatteryPlan.status)), "        ") in synced
+    assert '"""stale"""' not in synced and "def cost(self) -> float:\n" in synced
+    with pytest.raises(LookupError, match=r"BatteryPlan\.nonexistent"):
+        sync.synced(stub + "    def nonexistent(self) -> None: ...\n", _core)

@@ -17,7 +17,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
 }
 
 /// Stabilizing solution P (n, n) of the discrete algebraic Riccati equation
-/// `P = A'PA - A'PB (R + B'PB)^{-1} B'PA + Q`.
+/// ``P = A'PA - A'PB (R + B'PB)^{-1} B'PA + Q``.
 ///
 /// Args:
 ///     A: (n, n) state matrix.
