@@ -11,7 +11,7 @@ pub(super) const STEP_ROWS: usize = 7;
 const STEP0_VARS: usize = 2;
 const STEP_VARS: usize = 3;
 
-/// Index maps of the S-scenario QP (see the module docs for the layout).
+/// Index maps of the S-scenario QP.
 #[derive(Debug, Clone, Copy)]
 pub(super) struct Layout {
     /// Scenarios in the QP (those of positive weight).

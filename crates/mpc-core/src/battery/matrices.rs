@@ -6,7 +6,7 @@ use super::params::BatteryParams;
 use clarabel::algebra::CscMatrix;
 
 /// The constraint matrix A in CSC form (every row in the nonnegative cone: `b − A z ≥ 0`);
-/// see the module docs for the layout.
+/// see the docs of `battery` for the layout.
 pub(super) fn constraint_matrix(l: Layout, kappa_eta: f64) -> CscMatrix<f64> {
     let cap = l.s * (STEP_ROWS + 4) * l.h + U0_ROWS;
     let (mut rows, mut cols, mut vals) = (

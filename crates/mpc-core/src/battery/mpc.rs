@@ -114,7 +114,7 @@ impl BatteryMpc {
         Ok(self.multi.last_mut().expect("just pushed"))
     }
 
-    /// Two-stage scenario plan (module docs): `w_scen` (S, h) row-major SoC-unit scenarios,
+    /// Two-stage scenario plan (the docs of `battery`): `w_scen` (S, h) row-major SoC-unit scenarios,
     /// `weights` (S,) ≥ 0 with a positive sum (normalised here), `prices` (h,) per kWh. Returns
     /// the shared `u0`, every scenario's recourse plan and the expected objective. Input errors
     /// (and `Overflow`, as for `solve`) are returned; a solver failure gives the fallback plan

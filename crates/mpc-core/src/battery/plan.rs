@@ -12,7 +12,7 @@ pub enum PlanStatus {
     Solved,
     /// Clarabel converged to its reduced tolerances.
     AlmostSolved,
-    /// Clarabel failed; the previous plan's u shifted by one step (see the module docs).
+    /// Clarabel failed; the previous plan's u shifted by one step (see the docs of `battery`).
     FallbackShifted,
     /// Clarabel failed and there was no previous plan; u = 0.
     FallbackZero,
@@ -67,7 +67,7 @@ pub struct BatteryPlan {
     pub grid_serve: Vec<f64>,
     /// Spill e_0..e_{h-1} (SoC units), ≥ 0.
     pub spill: Vec<f64>,
-    /// The objective of the module docs at this plan.
+    /// The objective of the docs of `battery` at this plan.
     pub cost: f64,
     pub info: PlanInfo,
 }
@@ -91,7 +91,7 @@ pub struct ScenarioPlan {
     pub grid_serve: Vec<f64>,
     /// Per-scenario spill (S, h) row-major (SoC units).
     pub spill: Vec<f64>,
-    /// Per-scenario objective J_s (S,) of the module docs.
+    /// Per-scenario objective J_s (S,) of the docs of `battery`.
     pub scenario_costs: Vec<f64>,
     /// The expected objective Σ_s p_s J_s.
     pub cost: f64,
