@@ -232,11 +232,17 @@ def scenario_rows() -> list[str]:
 
 
 def closed_loop_seconds(days: int = 500) -> tuple[float, int]:
-    """Wall time per method (mean of classic ŵ = 0 and oracle) of the closed loop over ``days``
-    days: 24 MPC solves and 24 Rint plant steps per day; data building excluded; no LM."""
-    from instructmpc.experiments.energy import closed_loop_benchmark
+    """Wall time per method (mean of classic ŵ = 0 and oracle) of the energy experiment's closed
+    loop over ``days`` days: 24 MPC solves and 24 Rint plant steps per day; data building
+    excluded; no LM. Returns ``(seconds, days)``."""
+    from instructmpc.experiments.energy.config import EnergyConfig
+    from instructmpc.experiments.energy.data import build_data
+    from instructmpc.experiments.energy.runner import Experiment
 
-    return closed_loop_benchmark(days)
+    config = EnergyConfig(days=days)
+    exp = Experiment(config, build_data(config))
+    _, secs = exp.no_lm(show=False)
+    return (secs["classic"] + secs["oracle"]) / 2, len(exp.days)
 
 
 def main() -> None:
@@ -266,12 +272,9 @@ def main() -> None:
     )
     for line in scenario_rows():
         print("battery  " + line)
-    try:
-        secs, days = closed_loop_seconds(500)
-        per = f"per method, {days * 24} solves (goal <= 10 s)"
-        print(f"battery  {days}-day closed loop, no LM        {secs:8.2f} s   {per}")
-    except ImportError as exc:  # the experiment module is not there yet
-        print(f"battery  500-day closed loop: skipped ({exc})")
+    secs, days = closed_loop_seconds(500)
+    per = f"per method, {days * 24} solves (goal <= 10 s)"
+    print(f"battery  {days}-day closed loop, no LM        {secs:8.2f} s   {per}")
 
 
 if __name__ == "__main__":
