@@ -70,7 +70,7 @@ def test_exception_classes_are_imported_once(monkeypatch: pytest.MonkeyPatch) ->
 
 # Classes whose first slots are not (argument, message): what failed is a URL (the served
 # model's errors) or the instruction's length; they have their own tests below.
-OWN_CONSTRUCTOR = (errors.ServerError, errors.InstructionTooLongError)
+OWN_CONSTRUCTOR = (errors.ServerError, errors.InstructionTooLongError, errors.MissingExtraError)
 ALL_CLASSES = [
     c
     for c in dict.fromkeys(
@@ -108,6 +108,9 @@ def test_served_and_console_errors_keep_their_constructors() -> None:
     assert (err.url, err.reason, err.status, err.body) == ("http://h/v1", "bad gateway", 502, "body")
     back = pickle.loads(pickle.dumps(err))
     assert type(back) is errors.ServerHTTPError and str(back) == str(err) == "bad gateway (http://h/v1)"
+    missing = errors.MissingExtraError("torch", "llm")
+    assert isinstance(missing, ImportError) and missing.name == "torch" and "instructmpc[llm]" in str(missing)
+    assert pickle.loads(pickle.dumps(missing)).extra == "llm"
     long = errors.InstructionTooLongError(600, 500)
     assert (long.length, long.limit, long.argument) == (600, 500, "text") and isinstance(long, ValueError)
 
@@ -213,3 +216,11 @@ def test_battery_defaults_and_ranges_come_from_the_core() -> None:
     with pytest.raises(errors.InvalidParameterError) as info:
         im.BatteryMpc(horizon=4, capacity_kwh=10.0, max_power_kw=2.0, max_iter=True)
     assert info.value.argument == "max_iter"
+
+
+def test_require_extra_names_the_extra_only_for_the_missing_module() -> None:
+    assert errors.require_extra("json", "x").dumps([1]) == "[1]"
+    with pytest.raises(errors.MissingExtraError) as info:
+        errors.require_extra("no_such_module_instructmpc_test.sub", "gym")
+    assert info.value.module == "no_such_module_instructmpc_test" and info.value.extra == "gym"
+    assert "`gym` extra" in str(info.value)

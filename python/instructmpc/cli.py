@@ -22,7 +22,10 @@ _EXPERIMENTS = ("robot", "energy", "theory")
 
 def build_parser() -> argparse.ArgumentParser:
     """The parser with every available subcommand."""
+    from . import __version__
+
     parser = argparse.ArgumentParser(prog="instructmpc", description="InstructMPC experiments and tools.")
+    parser.add_argument("--version", action="version", version=f"instructmpc {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     costs.register(sub)
     for name in _EXPERIMENTS:
@@ -45,13 +48,16 @@ def _input_error(err: BaseException) -> tuple[str | None, str] | None:
     Input errors are the package's ``ValueError`` subclasses (one root,
     :class:`~instructmpc.errors.InstructMPCError`), which carry the offending argument in
     ``.argument`` and what is wrong in ``.message``, and :class:`ModelLoadError` (a model path
-    that cannot be loaded). Anything else is a bug or an environment failure and keeps its
+    that cannot be loaded) and :class:`MissingExtraError` (an optional dependency not installed:
+    the message names the extra). Anything else is a bug or an environment failure and keeps its
     traceback.
     """
-    from .errors import InstructMPCError, ModelLoadError
+    from .errors import InstructMPCError, MissingExtraError, ModelLoadError
 
     if isinstance(err, ModelLoadError):
         return "model", str(err)
+    if isinstance(err, MissingExtraError):
+        return None, str(err)
     if not (isinstance(err, ValueError) and isinstance(err, InstructMPCError)):
         return None
     return err.argument or None, err.message or str(err)

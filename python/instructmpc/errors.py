@@ -43,6 +43,7 @@ __all__ = [
     "LoopInputError",
     "LoopStateError",
     "MalformedResponseError",
+    "MissingExtraError",
     "ModelLoadError",
     "MpcError",
     "NonFiniteError",
@@ -69,6 +70,7 @@ __all__ = [
     "check_bool",
     "check_int",
     "check_real",
+    "require_extra",
 ]
 
 
@@ -410,6 +412,45 @@ class InstructionTooLongError(InvalidArgumentError):
 
 class TooManySubscribersError(InstructMPCError, RuntimeError):
     """The limit of simultaneous event streams is reached."""
+
+
+class MissingExtraError(InstructMPCError, ImportError):
+    """An optional dependency is not installed: ``MissingExtraError(module, extra)``.
+
+    The message names the extra that brings it (``pip install 'instructmpc[llm]'``); the CLI
+    prints it as one line and exits 2.
+
+    Attributes:
+        module: the top-level module that failed to import (``"torch"``); also ``.name``.
+        extra: the extra of ``instructmpc`` that installs it (``"llm"``).
+    """
+
+    def __init__(self, module: str, extra: str) -> None:
+        self.module = module
+        self.extra = extra
+        super().__init__(
+            None, f"this needs the `{extra}` extra ({module} is not installed): pip install 'instructmpc[{extra}]'"
+        )
+        self.name = module
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (type(self), (self.module, self.extra))
+
+
+def require_extra(module: str, extra: str) -> Any:
+    """Import ``module`` and return it, or raise :class:`MissingExtraError` naming ``extra``.
+
+    Only a missing ``module`` itself (or its own top-level package) becomes the typed error; a
+    broken install that fails deeper keeps its own ``ModuleNotFoundError``.
+    """
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if exc.name is not None and module.split(".")[0] == exc.name.split(".")[0]:
+            raise MissingExtraError(module.split(".")[0], extra) from exc
+        raise
 
 
 # -- validation helpers ---------------------------------------------------------------------

@@ -3,9 +3,10 @@
 numpy's bundled OpenBLAS threads every LAPACK call; on a small, shared machine its spinning
 worker threads make mid-sized dense solves (an ``eigh`` of a few hundred rows) far slower than
 one thread does (``docs/performance.md`` says how to measure it). The theory experiments do
-many small dense solves, so they run them with one BLAS thread. This finds the OpenBLAS libraries already loaded into the process and calls
-their ``*_set_num_threads*`` entry point; it is a no-op when none is found (other BLAS, other
-platforms) and restores the previous count on exit.
+many small dense solves, so they run them with one BLAS thread. This finds the OpenBLAS
+libraries already loaded into the process and calls their ``*_set_num_threads*`` entry point;
+it is a no-op when none is found (other BLAS, other platforms) and restores the previous count
+on exit.
 """
 
 from __future__ import annotations
