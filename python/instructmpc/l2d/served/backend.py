@@ -805,7 +805,7 @@ class ServedBackend:
             self.settings = _replace(self.settings, model_name=name)
             self.probe(refresh=True)
         elif kind in ("llama-cpp-python", "llama.cpp"):
-            from ...finetune.gguf_lora import convert_lora_to_gguf
+            from .gguf_lora import convert_lora_to_gguf
 
             gguf = convert_lora_to_gguf(path, path / "adapter.gguf", base_config=base_config)
             if kind == "llama-cpp-python":
