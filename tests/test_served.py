@@ -291,7 +291,7 @@ def test_multi_token_candidates_are_chained(server_f32) -> None:  # type: ignore
     local = LanguageToDistribution(lib, ROBOT_TASK)
     served = LanguageToDistribution(lib, ROBOT_TASK, model=server_f32.url)
     assert served.backend.mode_for(served.candidates) == "chain"
-    assert served.backend._pieces(" north-easterly wind") == [" north", "-", "e", "aster", "ly", " wind"]
+    assert served.backend.pieces(" north-easterly wind") == [" north", "-", "e", "aster", "ly", " wind"]
     contexts = robot_contexts(5, seed=8)
     np.testing.assert_allclose(served.logits(contexts), local.logits(contexts), atol=0.02)
 

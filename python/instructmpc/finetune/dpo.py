@@ -19,9 +19,10 @@ from typing import Any
 import numpy as np
 
 from .._durable import fsync_dir, fsync_tree
+from ..errors import InvalidArgumentError
 from ..l2d.adapters import ADAPTER_META, latest_adapter, load_adapter
-from ..l2d.errors import InvalidArgumentError
-from ..l2d.hf import _layer_kv
+from ..l2d.backend import TrainableBackend, require_trainable
+from ..l2d.core import LanguageToDistribution
 from .pairs import PreferencePair
 
 __all__ = [
@@ -100,7 +101,7 @@ class DpoMetrics:
     settings: dict[str, Any] = field(default_factory=dict)
 
 
-def attach_lora(backend: Any, settings: DpoSettings) -> Any:
+def attach_lora(backend: TrainableBackend, settings: DpoSettings) -> Any:
     """Wrap ``backend.model`` with a fresh LoRA adapter if it has none; returns the peft model."""
     from peft import LoraConfig, PeftModel, get_peft_model
 
@@ -130,7 +131,7 @@ def attach_lora(backend: Any, settings: DpoSettings) -> Any:
 
 
 def dpo_round(
-    l2d: Any,
+    l2d: LanguageToDistribution,
     pairs: Sequence[PreferencePair],
     settings: DpoSettings = DpoSettings(),
     *,
@@ -143,10 +144,15 @@ def dpo_round(
     The prompt of a pair is ``l2d.prompt(pair.context)``; completions are the scenario
     candidates (``" " + name``) without the EOS token trl appends (it would dominate a one-word
     completion). After training the backend's caches are invalidated.
+
+    Raises:
+        InvalidArgumentError: no pairs, or an ``l2d`` whose backend has no local model
+            (:class:`~instructmpc.l2d.backend.TrainableBackend`; a served L2D trains a local copy).
     """
     if len(pairs) == 0:
         raise InvalidArgumentError("pairs", "a DPO round needs at least one preference pair")
-    single = all(len(l2d.backend.encode(c)) == 1 for c in l2d.candidates)
+    backend = require_trainable(l2d.backend, "l2d")
+    single = all(len(backend.encode(c)) == 1 for c in l2d.candidates)
     if settings.engine == "prompt_shared" and single:
         return _dpo_round_shared(l2d, pairs, settings, round_index, pairs_in_store)
     import tempfile
@@ -155,7 +161,6 @@ def dpo_round(
     from datasets import Dataset
     from trl import DPOConfig, DPOTrainer
 
-    backend = l2d.backend
     tok = backend.tokenizer
     model = attach_lora(backend, settings)
     rng = np.random.default_rng(settings.seed + round_index)
@@ -214,8 +219,7 @@ def dpo_round(
     acc_key = next((k for k in ("rewards/accuracies", "train/rewards/accuracies") if logs and k in logs[-1]), None)
     shutil.rmtree(tmp, ignore_errors=True)
     backend.invalidate()
-    if hasattr(l2d, "clear_cache"):
-        l2d.clear_cache()
+    l2d.clear_cache()
     torch.set_grad_enabled(True)
     return DpoMetrics(
         round=round_index,
@@ -231,14 +235,18 @@ def dpo_round(
 
 
 def _dpo_round_shared(
-    l2d: Any, pairs: Sequence[PreferencePair], settings: DpoSettings, round_index: int, pairs_in_store: int | None
+    l2d: LanguageToDistribution,
+    pairs: Sequence[PreferencePair],
+    settings: DpoSettings,
+    round_index: int,
+    pairs_in_store: int | None,
 ) -> DpoMetrics:
     """DPO with single-token completions for one module; see :func:`dpo_round_modules`."""
     return dpo_round_modules([(l2d, pairs)], settings, round_index=round_index, pairs_in_store=[pairs_in_store])[0]
 
 
 def dpo_round_modules(
-    parts: Sequence[tuple[Any, Sequence[PreferencePair]]],
+    parts: Sequence[tuple[LanguageToDistribution, Sequence[PreferencePair]]],
     settings: DpoSettings = DpoSettings(),
     *,
     round_index: int = 1,
@@ -257,25 +265,29 @@ def dpo_round_modules(
     scorer uses (prefix and suffix encoded separately), so training and scoring agree.
 
     Returns one :class:`DpoMetrics` per part, in order.
+
+    Raises:
+        InvalidArgumentError: no parts, a part without pairs, modules with different backends,
+            or a backend without a local model (:class:`~instructmpc.l2d.backend.TrainableBackend`).
     """
     import torch
 
     if not parts:
         raise InvalidArgumentError("parts", "a DPO round needs at least one (module, pairs) part")
-    backend = parts[0][0].backend
-    if any(m.backend is not backend for m, _ in parts):
+    shared = parts[0][0].backend
+    if any(m.backend is not shared for m, _ in parts):
         raise InvalidArgumentError("parts", "all modules of one round must share one backend")
     if any(len(ps) == 0 for _, ps in parts):
         raise InvalidArgumentError("parts", "every part needs at least one preference pair")
+    backend = require_trainable(shared, "parts")
     model = attach_lora(backend, settings)
     torch.manual_seed(settings.seed + round_index)
     rng = np.random.default_rng(settings.seed + round_index)
-    cache_kw = getattr(backend, "_cache_kw", "past_key_values")
 
     class _Task:
         """One module's prompts, pairs and reference log-probs."""
 
-        def __init__(self, l2d: Any, pairs: Sequence[PreferencePair]) -> None:
+        def __init__(self, l2d: LanguageToDistribution, pairs: Sequence[PreferencePair]) -> None:
             idx = rng.permutation(len(pairs))
             if settings.max_pairs is not None:
                 idx = idx[: settings.max_pairs]
@@ -287,11 +299,7 @@ def dpo_round_modules(
             for p in self.used:
                 self.by_ctx[cpos[p.context]].append((cand[p.chosen], cand[p.rejected]))
             self.prefix_ids = backend.encode(l2d.prefix)
-            enc = getattr(backend, "encode_suffix", None)
-            self.suffix_ids = [
-                enc(l2d.suffix(c)) if enc else backend.encode(l2d.suffix(c))[-backend.max_suffix_tokens :]
-                for c in self.contexts
-            ]
+            self.suffix_ids = [backend.encode_suffix(l2d.suffix(c)) for c in self.contexts]
             self.order: list[int] = []
             self.losses: list[float] = []
             self.accs: list[float] = []
@@ -299,21 +307,14 @@ def dpo_round_modules(
 
         def last_logprobs(self, rows: list[int]) -> Any:
             """(len(rows), V) log-softmax at the end of prompts ``rows`` (differentiable)."""
-            from transformers import DynamicCache
-
             seqs = [self.suffix_ids[r] for r in rows]
             n_pre = len(self.prefix_ids)
             b, width = len(seqs), max(len(s) for s in seqs)
             kwargs: dict[str, Any] = {"logits_to_keep": 1}
-            if n_pre:
-                pre = model(input_ids=torch.tensor([self.prefix_ids]), use_cache=True)
-                pkv = getattr(pre, "cache", None) or pre.past_key_values
-                cache = DynamicCache()
-                for li, (k, v) in enumerate(_layer_kv(pkv)):
-                    cache.update(k.expand(b, -1, -1, -1), v.expand(b, -1, -1, -1), li)
-                kwargs[cache_kw] = cache
+            if n_pre:  # the shared prefix once per step, its cache expanded to the batch
+                kwargs[backend.cache_kwarg] = backend.prefix_cache(self.prefix_ids, b)
                 kwargs["use_cache"] = True
-            ids = torch.full((b, width), backend._pad_id, dtype=torch.long)
+            ids = torch.full((b, width), backend.pad_id, dtype=torch.long)
             mask = torch.zeros((b, n_pre + width), dtype=torch.long)
             mask[:, :n_pre] = 1
             pos = torch.zeros((b, width), dtype=torch.long)
@@ -365,8 +366,7 @@ def dpo_round_modules(
     seconds = time.perf_counter() - t0
     backend.invalidate()
     for m, _ in parts:
-        if hasattr(m, "clear_cache"):
-            m.clear_cache()
+        m.clear_cache()
     stored = list(pairs_in_store) if pairs_in_store is not None else [None] * len(parts)
     conf = {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(settings).items()}
     return [
@@ -385,7 +385,7 @@ def dpo_round_modules(
     ]
 
 
-def save_adapter(backend: Any, directory: str | os.PathLike[str], metadata: dict[str, Any]) -> Path:
+def save_adapter(backend: TrainableBackend, directory: str | os.PathLike[str], metadata: dict[str, Any]) -> Path:
     """Write the LoRA adapter of ``backend.model`` to ``directory`` atomically.
 
     The adapter and ``instructmpc_adapter.json`` (``metadata``: dataset size, metrics, ...) are
@@ -402,7 +402,7 @@ def save_adapter(backend: Any, directory: str | os.PathLike[str], metadata: dict
     tmp = target.parent / f".{target.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     try:
         model.save_pretrained(str(tmp))
-        meta = {"format": "instructmpc.adapter/1", "base_model": getattr(backend, "identifier", None), **metadata}
+        meta = {"format": "instructmpc.adapter/1", "base_model": backend.identifier, **metadata}
         with open(tmp / ADAPTER_META, "w", encoding="utf-8") as fh:
             json.dump(meta, fh, indent=2, default=float)
         fsync_tree(tmp)

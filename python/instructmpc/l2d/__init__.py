@@ -4,7 +4,15 @@ Importing this package is cheap: torch and transformers are imported only when a
 backend is created.
 """
 
-from .backend import ScoringBackend
+from .backend import (
+    AdapterTarget,
+    HiddenStateBackend,
+    ScoringBackend,
+    TrainableBackend,
+    is_served,
+    is_server_url,
+    resolve_backend,
+)
 from .core import LanguageToDistribution, sanitize_context
 from .errors import (
     InvalidArgumentError,
@@ -18,7 +26,9 @@ from .features import LanguageFeatures
 from .scenarios import ScenarioLibrary
 
 __all__ = [
+    "AdapterTarget",
     "HFCausalLMBackend",
+    "HiddenStateBackend",
     "InvalidArgumentError",
     "L2DError",
     "LanguageFeatures",
@@ -29,6 +39,10 @@ __all__ = [
     "ScoringBackend",
     "ScoringError",
     "ScoringFallbackWarning",
+    "TrainableBackend",
+    "is_served",
+    "is_server_url",
+    "resolve_backend",
     "sanitize_context",
 ]
 

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from ..errors import InvalidArgumentError, ModelLoadError
+from .backend import BackendHolder, TrainableBackend, is_served
 
 __all__ = ["ADAPTER_META", "install_adapter", "latest_adapter", "load_adapter"]
 
@@ -22,8 +23,9 @@ __all__ = ["ADAPTER_META", "install_adapter", "latest_adapter", "load_adapter"]
 ADAPTER_META = "instructmpc_adapter.json"
 
 
-def load_adapter(backend: Any, directory: str | os.PathLike[str]) -> dict[str, Any]:
-    """Load a LoRA adapter written by :func:`save_adapter` into ``backend`` (replacing any).
+def load_adapter(backend: TrainableBackend, directory: str | os.PathLike[str]) -> dict[str, Any]:
+    """Load a LoRA adapter written by :func:`~instructmpc.finetune.dpo.save_adapter` into
+    ``backend``'s local model (replacing any).
 
     Returns the adapter's metadata. Raises :class:`ModelLoadError` naming the path if the
     directory is not a complete adapter.
@@ -67,7 +69,10 @@ def latest_adapter(root: str | os.PathLike[str]) -> Path | None:
 
 
 def install_adapter(
-    l2ds: Sequence[Any], adapter_dir: str | os.PathLike[str], *, train_backend: Any = None
+    l2ds: Sequence[BackendHolder],
+    adapter_dir: str | os.PathLike[str],
+    *,
+    train_backend: TrainableBackend | None = None,
 ) -> Literal["local", "served"]:
     """Make every L2D in ``l2ds`` score with the adapter in ``adapter_dir``.
 
@@ -84,16 +89,16 @@ def install_adapter(
         InvalidArgumentError: ``l2ds`` empty, or a served backend without ``train_backend``.
         ModelLoadError: ``adapter_dir`` is not a complete adapter.
     """
-    from .served import ServedBackend, push_adapter
-
     if not l2ds:
         raise InvalidArgumentError("l2ds", "needs at least one L2D")
     first = l2ds[0]
-    if not isinstance(first.backend, ServedBackend):
+    if not is_served(first.backend):
         load_adapter(first.backend, adapter_dir)
         return "local"
     if train_backend is None:
         raise InvalidArgumentError("train_backend", "a served L2D needs the local copy the round trained")
+    from .served import push_adapter
+
     load_adapter(train_backend, adapter_dir)  # the local copy holds the tuned weights
     where = push_adapter(first, adapter_dir, train_backend)
     if where == "local":  # the server cannot take it: every L2D scores locally from now on

@@ -8,12 +8,12 @@ import unicodedata
 import warnings
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .backend import ScoringBackend
+from .backend import HiddenStateBackend, ScoringBackend, fails_loudly, resolve_backend
 from .errors import InvalidArgumentError, ScoringError, ScoringFallbackWarning
 from .scenarios import ScenarioLibrary, as_trajectories
 
@@ -56,7 +56,7 @@ class LanguageToDistribution:
         model: ``None`` (bundled SmolLM2-135M-Instruct), a local Hugging Face checkpoint directory
             or ``.gguf`` file, an ``http(s)://HOST:PORT/v1`` URL of an OpenAI-compatible server
             (:class:`~instructmpc.l2d.served.ServedBackend`), or any object implementing
-            :class:`ScoringBackend`.
+            :class:`ScoringBackend` (see :func:`~instructmpc.l2d.backend.resolve_backend`).
         examples: few-shot ``(context, scenario name)`` pairs placed before the query.
         batch_size: contexts per forward pass (Hugging Face backend).
         cache_size: number of contexts whose probabilities are cached (0 disables the cache).
@@ -124,21 +124,12 @@ class LanguageToDistribution:
         self.safe_scenario = safe_scenario
         self.cache_size = cache_size
         self.candidates: tuple[str, ...] = tuple(" " + n.strip() for n in self.names)
-        if isinstance(model, ScoringBackend):
-            self.backend: Any = model
-        elif isinstance(model, str) and model.lower().startswith(("http://", "https://")):
-            from .served import ServedBackend
-
-            self.backend = ServedBackend(model)
-        else:
-            from .hf import HFCausalLMBackend
-
-            self.backend = HFCausalLMBackend(model, batch_size=batch_size)
+        self.backend: ScoringBackend = resolve_backend(model, batch_size=batch_size)
         self._cache: OrderedDict[tuple[int, str], NDArray[np.float64]] = OrderedDict()
         # (backend version, context) -> (d_model,) final hidden state; views share it too
         self._hidden_cache: OrderedDict[tuple[int, str], NDArray[np.float64]] = OrderedDict()
         # calibration is for the base model: the weights this L2D was built on
-        self._base_version = int(getattr(self.backend, "version", 0))
+        self._base_version = int(self.backend.version)
         self._last_good: NDArray[np.float64] | None = None
         self.stats = {"scored": 0, "cache_hits": 0, "fallbacks": 0, "hidden_computed": 0, "hidden_cache_hits": 0}
 
@@ -228,7 +219,7 @@ class LanguageToDistribution:
         sets ``fail_loudly = True`` (a served model), whose errors are raised.
         """
         ctx = self._check_contexts(contexts)
-        version = int(getattr(self.backend, "version", 0))
+        version = int(self.backend.version)
         out = np.empty((len(ctx), len(self.names)), dtype=np.float64)
         todo: dict[str, list[int]] = {}
         for i, c in enumerate(ctx):
@@ -251,7 +242,7 @@ class LanguageToDistribution:
             except (KeyboardInterrupt, SystemExit, InvalidArgumentError):
                 raise
             except Exception as exc:
-                if getattr(self.backend, "fail_loudly", False):  # e.g. a served model: never a silent prior
+                if fails_loudly(self.backend):  # e.g. a served model: never a silent prior
                     raise
                 self.stats["fallbacks"] += len(uniq)
                 warnings.warn(
@@ -300,7 +291,7 @@ class LanguageToDistribution:
         view._last_good = None
         return view
 
-    def with_backend(self, backend: Any) -> LanguageToDistribution:
+    def with_backend(self, backend: ScoringBackend) -> LanguageToDistribution:
         """A view of this L2D scoring with another backend (same prompt, scenarios and
         calibration) and empty caches of its own, so it never reads or writes this one's
         (a training copy of the model, a local copy of a served model)."""
@@ -344,15 +335,15 @@ class LanguageToDistribution:
             InvalidArgumentError: the backend gives no hidden states (``argument="model"``).
             ScoringError: the backend failed; there is no prior to fall back to for features.
         """
-        fn = getattr(self.backend, "hidden_states", None)
-        if not callable(fn):
+        backend = self.backend
+        if not isinstance(backend, HiddenStateBackend):
             raise InvalidArgumentError(
                 "model",
                 f"the backend {type(self.backend).__name__} gives no hidden states "
                 "(a local Hugging Face model is needed for language-model features)",
             )
         ctx = self._check_contexts(contexts)
-        version = int(getattr(self.backend, "version", 0))
+        version = int(backend.version)
         rows: dict[str, NDArray[np.float64]] = {}
         for c in ctx:
             hit = self._hidden_cache.get((version, c)) if self.cache_size else None
@@ -362,7 +353,7 @@ class LanguageToDistribution:
                 self.stats["hidden_cache_hits"] += 1
         todo = [c for c in dict.fromkeys(ctx) if c not in rows]
         if todo:
-            h = np.asarray(fn(self.prefix, [self._query(c) for c in todo]), dtype=np.float64)
+            h = np.asarray(backend.hidden_states(self.prefix, [self._query(c) for c in todo]), dtype=np.float64)
             if h.ndim != 2 or h.shape[0] != len(todo) or not np.all(np.isfinite(h)):
                 raise ScoringError(f"the backend returned an invalid hidden-state array of shape {h.shape}")
             self.stats["hidden_computed"] += len(todo)
@@ -374,7 +365,7 @@ class LanguageToDistribution:
                     if len(self._hidden_cache) > self.cache_size:
                         self._hidden_cache.popitem(last=False)
         if not ctx:  # (0, d_model): the backend knows d_model
-            return np.asarray(fn(self.prefix, []), dtype=np.float64)
+            return np.asarray(backend.hidden_states(self.prefix, []), dtype=np.float64)
         return np.stack([rows[c] for c in ctx])
 
     def prefetch(self, contexts: Sequence[str]) -> None:

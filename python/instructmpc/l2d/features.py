@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .backend import backend_identifier
 from .core import LanguageToDistribution
 from .errors import InvalidArgumentError
 
@@ -158,7 +159,7 @@ class LanguageFeatures:
         self._scale = float(scale)
 
     def _backend_versions(self) -> tuple[int, ...]:
-        return tuple(int(getattr(m.backend, "version", 0)) for m in self._modules)
+        return tuple(int(m.backend.version) for m in self._modules)
 
     # -- shapes ---------------------------------------------------------------------------
     @property
@@ -249,7 +250,7 @@ class LanguageFeatures:
         prompts: what a run directory compares on resume (bit-exact; see :meth:`from_basis`)."""
         head = {
             "names": list(self._names),
-            "models": [str(getattr(m.backend, "identifier", type(m.backend).__name__)) for m in self._modules],
+            "models": [backend_identifier(m.backend) for m in self._modules],
             "prefixes": [m.prefix for m in self._modules],
             "components": self._components,
             "shapes": [list(self._trajectories.shape), list(self._basis.shape)],
