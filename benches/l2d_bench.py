@@ -3,6 +3,11 @@
 Prints JSON: contexts/s cold (batched, and one at a time), cached, for the thread count in use,
 and the time of a 240-pair DPO round (prompt-shared engine) plus the per-step time of trl's
 ``DPOTrainer`` on the same pairs. Numbers go to ``docs/performance.md``.
+
+The DPO part trains on the direction module's pairs of the committed robot run
+(``results/robot/run/pairs-direction.jsonl``; ``--pairs`` names another file). A pairs file that
+is missing, or whose scenario names are not the robot's direction scenarios, stops the bench
+with an error before anything is measured: ``--no-dpo`` times the scoring only.
 """
 
 from __future__ import annotations
@@ -14,28 +19,48 @@ import time
 
 import numpy as np
 
+DEFAULT_PAIRS = "results/robot/run/pairs-direction.jsonl"
+DPO_PAIRS = 240  # pairs of the timed round
+
 
 def main() -> None:
     """Parses the command line, runs the measurements and prints them as one JSON object."""
     ap = argparse.ArgumentParser(description="L2D scoring throughput and DPO round time (bundled SmolLM2-135M).")
     ap.add_argument("--contexts", type=int, default=96, help="distinct robot contexts to score")
     ap.add_argument(
-        "--pairs", default="results/robot/run/pairs.jsonl", help="preference pairs for the DPO part (skipped if absent)"
+        "--pairs",
+        default=DEFAULT_PAIRS,
+        help=f"preference pairs (JSONL, direction scenarios) for the DPO part (default: {DEFAULT_PAIRS})",
     )
     ap.add_argument("--threads", default="auto", help="torch threads: an integer or 'auto'")
     ap.add_argument("--no-dpo", action="store_true", help="scoring only")
     ap.add_argument("--trl-steps", type=int, default=2, help="trl DPOTrainer steps to time (0: skip)")
     args = ap.parse_args()
-
-    import torch
+    if args.contexts < 1:
+        ap.error(f"--contexts must be >= 1, got {args.contexts}")
 
     from instructmpc.envs import robot as R
-    from instructmpc.finetune import DpoSettings, PreferenceStore, dpo_round
-    from instructmpc.l2d.core import LanguageToDistribution
-    from instructmpc.l2d.hf import HFCausalLMBackend
+    from instructmpc.finetune import DpoSettings, PreferencePair, PreferenceStore, dpo_round
 
     env = R.RobotTracking()
     lib = R.build_scenario_library(env, k=10, episodes=200, seed=12345)
+    pairs: list[PreferencePair] = []
+    if not args.no_dpo:  # checked before the model loads: a bench that cannot run says so at once
+        if not os.path.isfile(args.pairs):
+            ap.error(f"--pairs {args.pairs}: no such file (run from the repository root, or pass --no-dpo)")
+        pairs = PreferenceStore(args.pairs).pairs()[:DPO_PAIRS]
+        unknown = sorted({n for p in pairs for n in (p.chosen, p.rejected)} - set(lib.names))
+        if not pairs or unknown:
+            ap.error(
+                f"--pairs {args.pairs}: "
+                + (f"scenario names {unknown} are not the robot's {list(lib.names)}" if unknown else "holds no pairs")
+            )
+
+    import torch
+
+    from instructmpc.l2d.core import LanguageToDistribution
+    from instructmpc.l2d.hf import HFCausalLMBackend
+
     out: dict[str, object] = {"loadavg_1min": os.getloadavg()[0]}
     t0 = time.perf_counter()
     backend = HFCausalLMBackend(None, num_threads=args.threads if args.threads == "auto" else int(args.threads))
@@ -66,8 +91,8 @@ def main() -> None:
     out["cold_one_at_a_time_ctx_per_s"] = len(singles) / (time.perf_counter() - t0)  # < 16 with --contexts < 16
     out["mean_suffix_tokens"] = float(np.mean([len(backend.encode(l2d.suffix(c))) for c in ctx]))
     out["prefix_tokens"] = len(backend.encode(l2d.prefix))
-    if not args.no_dpo and os.path.exists(args.pairs):
-        pairs = PreferenceStore(args.pairs).pairs()[:240]
+    if pairs:
+        out["dpo_pairs_file"] = args.pairs
         m = dpo_round(l2d, pairs, DpoSettings())
         out["dpo_round_prompt_shared"] = {
             "pairs": m.pairs_used,
