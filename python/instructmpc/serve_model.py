@@ -239,7 +239,7 @@ class LlamaServerProcess:
             ModelLoadError: llama-cpp-python is missing, or the model file is.
             ServerStartError: the server exited, or did not answer within ``ready_timeout``.
         """
-        from .l2d.served import ServerStartError
+        from .errors import ServerStartError
 
         if self._proc is not None and self._proc.poll() is None:
             return self
@@ -408,7 +408,7 @@ def _run(args: argparse.Namespace) -> int:
         return 0
     lora = args.lora
     if lora is not None and Path(lora).is_dir():
-        from .finetune.gguf_lora import convert_lora_to_gguf
+        from .l2d.served.gguf_lora import convert_lora_to_gguf
 
         lora = str(convert_lora_to_gguf(lora))
     settings = ServeSettings(
