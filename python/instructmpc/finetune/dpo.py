@@ -21,7 +21,7 @@ import numpy as np
 from .._durable import fsync_dir, fsync_tree
 from ..errors import InvalidArgumentError
 from ..l2d.adapters import ADAPTER_META, latest_adapter, load_adapter
-from ..l2d.backend import TrainableBackend, require_trainable
+from ..l2d.backend import TrainableBackend, backend_identifier, require_trainable
 from ..l2d.core import LanguageToDistribution
 from .pairs import PreferencePair
 
@@ -402,7 +402,7 @@ def save_adapter(backend: TrainableBackend, directory: str | os.PathLike[str], m
     tmp = target.parent / f".{target.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     try:
         model.save_pretrained(str(tmp))
-        meta = {"format": "instructmpc.adapter/1", "base_model": backend.identifier, **metadata}
+        meta = {"format": "instructmpc.adapter/1", "base_model": backend_identifier(backend), **metadata}
         with open(tmp / ADAPTER_META, "w", encoding="utf-8") as fh:
             json.dump(meta, fh, indent=2, default=float)
         fsync_tree(tmp)

@@ -90,16 +90,15 @@ class TrainableBackend(Protocol):
     Attributes:
         model: the causal LM (a torch module; a peft model once an adapter is attached).
         tokenizer: its tokenizer.
-        identifier: what the model is (a path, ``bundled:...``), for adapter metadata.
-        version: as in :class:`ScoringBackend`.
         pad_id: the token id that pads a batch's suffixes.
         cache_kwarg: the model's forward keyword for a KV cache (``past_key_values`` or ``cache``).
+
+    (``version`` and ``identifier`` are not members: on a served backend they are properties
+    that ask the server, and an ``isinstance`` check must not.)
     """
 
     model: Any
     tokenizer: Any
-    identifier: str
-    version: int
     pad_id: int
     cache_kwarg: str
 
