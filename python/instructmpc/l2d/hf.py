@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._durable import fsync_tree
-from ..errors import InvalidArgumentError, ModelLoadError, ScoringError, SuffixTruncatedWarning
+from ..errors import InvalidArgumentError, ModelLoadError, ScoringError, SuffixTruncatedWarning, require_extra
 
 __all__ = [
     "BUNDLED_MODEL_NAME",
@@ -229,7 +229,9 @@ class HFCausalLMBackend:
             raise InvalidArgumentError("batch_size", f"must be a positive int, got {batch_size!r}")
         if not isinstance(max_suffix_tokens, int) or max_suffix_tokens < 8:
             raise InvalidArgumentError("max_suffix_tokens", f"must be an int >= 8, got {max_suffix_tokens!r}")
-        import torch
+        # a wheel installed without the `llm` extra: one line naming it, not a torch traceback
+        torch = require_extra("torch", "llm")
+        require_extra("transformers", "llm")
 
         threads = resolve_threads(num_threads)
         if threads is not None:
