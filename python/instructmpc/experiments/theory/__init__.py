@@ -36,8 +36,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..errors import InvalidParameterError
-from ..theory import (
+from ...errors import InvalidParameterError
+from ...theory import (
     LOSSES,
     ParameterBall,
     TheorySystem,
@@ -46,8 +46,8 @@ from ..theory import (
     horizon_rule,
     theorem1_bound,
 )
-from ..theory.blas import blas_threads
-from ..theory.scenarios import ScenarioProcess
+from ...theory.blas import blas_threads
+from ...theory.scenarios import ScenarioProcess
 
 __all__ = [
     "LdRow",
@@ -85,7 +85,7 @@ def robot_plant() -> Plant:
     """The paper's robot plant (``envs.robot``) with wind scenarios: calm, and a steady wind
     of strength 10 from N, E, S or W (force ``−0.2 Z`` on the velocity), plus ``U(−2, 2)²``
     wind noise — so ``w_t`` acts on the velocity coordinates only and ``‖w_t‖ ≤ 2 + 0.4√2``."""
-    from ..envs.robot import RobotTracking
+    from ...envs.robot import RobotTracking
 
     env = RobotTracking()
     dirs = np.array([[0.0, 0.0], [0.0, 1.0], [1.0, 0.0], [0.0, -1.0], [-1.0, 0.0]])
