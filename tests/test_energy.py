@@ -128,7 +128,7 @@ def test_data_is_the_real_golden_record(exp) -> None:
 
 
 def test_contexts_use_training_families_only(exp) -> None:
-    from instructmpc.experiments.contexts_energy import HELD_OUT_FAMILIES, TRAIN_FAMILIES, all_texts
+    from instructmpc.experiments.energy.contexts import HELD_OUT_FAMILIES, TRAIN_FAMILIES, all_texts
 
     d = exp.data
     assert {c.family for c in d.contexts.values()} <= set(TRAIN_FAMILIES)
@@ -139,7 +139,7 @@ def test_contexts_use_training_families_only(exp) -> None:
 
 
 def test_scenario_shapes_and_physics(exp) -> None:
-    from instructmpc.experiments.contexts_energy import SCENARIO_NAMES
+    from instructmpc.experiments.energy.contexts import SCENARIO_NAMES
 
     day = int(exp.data.test_days[5])
     traj, prior = exp.scenarios.joint_day(day)

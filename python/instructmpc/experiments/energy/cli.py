@@ -21,8 +21,8 @@ from typing import Any
 import numpy as np
 
 from ...errors import OutputDirError
-from ..contexts_energy import EVENT_NAMES, SCENARIO_NAMES, WEATHER
 from .config import LM_METHODS, METHODS, NO_LM_METHODS, EnergyConfig
+from .contexts import EVENT_NAMES, SCENARIO_NAMES, WEATHER
 from .data import build_data
 from .report import (
     breakdown_rows,

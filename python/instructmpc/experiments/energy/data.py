@@ -18,8 +18,8 @@ from numpy.typing import NDArray
 
 from ...envs.energy import hourly_days, load_weather, pv_power, sample_load
 from ...l2d.errors import InvalidArgumentError
-from ..contexts_energy import EVENT_NAMES, WEATHER, DayContext, make_context, weather_class
 from .config import EVENT_PROBS, HOURS, EnergyConfig
+from .contexts import EVENT_NAMES, WEATHER, DayContext, make_context, weather_class
 
 __all__ = ["ChronoScenarios", "DayScenarios", "EnergyData", "build_data"]
 

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from ...finetune.store import PreferenceStore
-from ..contexts_energy import EVENT_NAMES, HELD_OUT_FAMILIES, TRAIN_FAMILIES, WEATHER, all_texts
+from .contexts import EVENT_NAMES, HELD_OUT_FAMILIES, TRAIN_FAMILIES, WEATHER, all_texts
 
 __all__ = ["CONDITIONS", "measure_interference"]
 

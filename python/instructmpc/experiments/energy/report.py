@@ -15,8 +15,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..._durable import atomic_savez, atomic_write, atomic_write_text
-from ..contexts_energy import EVENT_NAMES, WEATHER
 from .config import METHODS
+from .contexts import EVENT_NAMES, WEATHER
 from .data import EnergyData
 from .simulate import DayResult
 

@@ -38,7 +38,9 @@ from numpy.typing import NDArray
 
 from ...envs.energy import RintBattery
 from ...errors import InvalidArgumentError
-from ..contexts_energy import (
+from ..progress import progress
+from .config import HOURS, EnergyConfig
+from .contexts import (
     EVENT_NAMES,
     EVENT_TASK,
     FEW_SHOT_EVENT,
@@ -47,8 +49,6 @@ from ..contexts_energy import (
     WEATHER,
     WEATHER_TASK,
 )
-from ..progress import progress
-from .config import HOURS, EnergyConfig
 from .controllers import BatteryController, CertaintyEquivalentBattery, ScenarioBattery, day_prices, make_mpc
 from .data import ChronoScenarios, EnergyData
 from .simulate import DayResult, fixed_forecast_policy, simulate_day
