@@ -82,7 +82,7 @@ def test_closed_loop_without_learning_equals_a_rollout_with_the_same_predictions
 
 def test_perfect_reader_cost_equals_the_direct_rollout_with_the_true_scenarios(experiment) -> None:  # type: ignore[no-untyped-def]
     """The perfect reader through the loop vs a rollout with ŵ_t = w^{true scenario of c_t}."""
-    from instructmpc.envs import robot_scenarios as F
+    from instructmpc.experiments.robot import scenarios as F
 
     env, k = experiment.env, experiment.config.horizon
     for sset in ("direction", "factored"):
@@ -105,7 +105,7 @@ def test_perfect_reader_cost_equals_the_direct_rollout_with_the_true_scenarios(e
 
 def test_factored_scenarios_are_the_mean_windows_of_their_labels() -> None:
     """Each (direction, timing, strength) trajectory against a direct numpy mean over history."""
-    from instructmpc.envs import robot_scenarios as F
+    from instructmpc.experiments.robot import scenarios as F
 
     env = R.RobotTracking(T=60)
     fs = F.build_factored_scenarios(env, k=4, episodes=120, seed=5)

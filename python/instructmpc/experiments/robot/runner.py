@@ -43,9 +43,9 @@ from ..._core import LqMpc
 from ..._durable import atomic_savez, atomic_write_text
 from ...control import perfect_predictions, zero_predictions
 from ...envs import robot as R
-from ...envs import robot_scenarios as F
 from ...l2d.errors import InvalidArgumentError
 from ..progress import progress
+from . import scenarios as F
 from .config import CALIBRATION_CONTEXTS, RobotExperimentConfig
 
 __all__ = ["METHODS", "CrashForTest", "EpisodeResult", "RobotExperiment"]

@@ -18,9 +18,18 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from ..l2d.errors import InvalidArgumentError
-from ..l2d.scenarios import ScenarioLibrary
-from .robot import CALM, COMPASS, SCENARIO_NAMES, RobotEpisode, RobotTracking, compass_direction, gust_strength, windows
+from ...envs.robot import (
+    CALM,
+    COMPASS,
+    SCENARIO_NAMES,
+    RobotEpisode,
+    RobotTracking,
+    compass_direction,
+    gust_strength,
+    windows,
+)
+from ...l2d.errors import InvalidArgumentError
+from ...l2d.scenarios import ScenarioLibrary
 
 __all__ = [
     "DIRECTION_TASK",
