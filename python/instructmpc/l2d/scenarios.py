@@ -15,7 +15,7 @@ from numpy.typing import ArrayLike, NDArray
 from .._durable import atomic_savez
 from .errors import InvalidArgumentError, ScenarioError
 
-__all__ = ["ScenarioLibrary", "as_trajectories"]
+__all__ = ["ScenarioLibrary", "as_trajectories", "scenario_distances"]
 
 
 def as_trajectories(scenarios: Mapping[str, ArrayLike]) -> tuple[tuple[str, ...], NDArray[np.float64]]:
@@ -207,3 +207,27 @@ class ScenarioLibrary:
                 descriptions=header.get("descriptions", {}),
                 metadata=header.get("metadata", {}),
             )
+
+
+def scenario_distances(window: ArrayLike, trajectories: ArrayLike) -> NDArray[np.float64]:
+    """``dist(w, w^s)`` for every scenario.
+
+    Args:
+        window: ``(h, n)`` revealed disturbances ``w_{t..t+h-1}``, ``1 <= h <= k``.
+        trajectories: ``(S, k, n)`` scenario trajectories.
+
+    Returns:
+        ``(S,)`` Frobenius distances ``||w - w^s[:h]||``.
+    """
+    w = np.asarray(window, dtype=np.float64)
+    W = np.asarray(trajectories, dtype=np.float64)
+    if W.ndim != 3:
+        raise InvalidArgumentError("trajectories", f"expected shape (S, k, n), got {W.shape}")
+    if w.ndim != 2 or w.shape[1] != W.shape[2] or not (1 <= w.shape[0] <= W.shape[1]):
+        raise InvalidArgumentError(
+            "window", f"expected shape (h, {W.shape[2]}) with 1 <= h <= {W.shape[1]}, got {w.shape}"
+        )
+    if not np.all(np.isfinite(w)):
+        raise InvalidArgumentError("window", "contains non-finite values")
+    diff = W[:, : w.shape[0]] - w[None]
+    return np.sqrt(np.einsum("skn,skn->s", diff, diff))
