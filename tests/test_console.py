@@ -27,7 +27,7 @@ from instructmpc import LqMpc
 from instructmpc.console import MAX_INSTRUCTION_CHARS, ConsoleConfig, create_app
 from instructmpc.console.app import MAX_BODY_BYTES, STATIC_DIR
 from instructmpc.console.driver import INITIAL_CONTEXT
-from instructmpc.envs import robot as R
+from instructmpc.experiments.robot import application as R
 from instructmpc.finetune.dpo import DpoSettings
 from instructmpc.l2d.errors import InvalidArgumentError
 

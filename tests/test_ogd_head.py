@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import instructmpc as im
-from instructmpc.envs import robot as R
+from instructmpc.experiments.robot import application as R
 from instructmpc.loop import AffineHead, InstructMPC, LoopInputError, OgdSettings, RunDirMismatchError
 
 K = 4

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from instructmpc import LqMpc
-from instructmpc.envs import robot as R
+from instructmpc.experiments.robot import application as R
 
 
 def test_plant_matches_the_paper() -> None:

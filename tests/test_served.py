@@ -23,12 +23,12 @@ from typing import Any
 import numpy as np
 import pytest
 
-from instructmpc.envs.robot import (
+from instructmpc.envs.robot import COMPASS
+from instructmpc.experiments.robot.scenarios import SCENARIO_NAMES
+from instructmpc.experiments.robot.texts import (
     _CALM_SENTENCES,
-    COMPASS,
     HELD_OUT_FAMILIES,
     ROBOT_TASK,
-    SCENARIO_NAMES,
     TRAIN_FAMILIES,
     _gust_sentence,
     few_shot_examples,

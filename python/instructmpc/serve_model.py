@@ -360,7 +360,7 @@ def bench(n_contexts: int = 64, *, threads: int | None = 2, concurrency: int = 4
     """
     import numpy as np
 
-    from .envs import robot as R
+    from .experiments.robot import application as R
     from .l2d.core import LanguageToDistribution
     from .l2d.hf import HFCausalLMBackend
     from .l2d.served import ServedBackend, ServedSettings

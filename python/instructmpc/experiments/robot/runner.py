@@ -42,9 +42,9 @@ from numpy.typing import NDArray
 from ..._core import LqMpc
 from ..._durable import atomic_savez, atomic_write_text
 from ...control import perfect_predictions, zero_predictions
-from ...envs import robot as R
 from ...l2d.errors import InvalidArgumentError
 from ..progress import progress
+from . import application as R
 from . import scenarios as F
 from .config import CALIBRATION_CONTEXTS, RobotExperimentConfig
 

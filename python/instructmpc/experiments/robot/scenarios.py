@@ -18,29 +18,78 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from ...envs.robot import (
-    CALM,
-    COMPASS,
-    SCENARIO_NAMES,
-    RobotEpisode,
-    RobotTracking,
-    compass_direction,
-    gust_strength,
-    windows,
-)
+from ...envs.robot import CALM, COMPASS, RobotEpisode, RobotTracking, compass_direction
 from ...l2d.errors import InvalidArgumentError
 from ...l2d.scenarios import ScenarioLibrary
 
 __all__ = [
     "DIRECTION_TASK",
+    "SCENARIO_NAMES",
     "STRENGTHS",
     "STRENGTH_TASK",
     "TIMINGS",
     "TIMING_TASK",
     "FactoredScenarios",
     "build_factored_scenarios",
+    "build_scenario_library",
     "factored_labels",
+    "gust_strength",
+    "windows",
 ]
+
+#: Scenario names, in library order: calm first, then the 8 compass directions the gust comes from.
+SCENARIO_NAMES: tuple[str, ...] = (
+    CALM,
+    "north",
+    "northeast",
+    "east",
+    "southeast",
+    "south",
+    "southwest",
+    "west",
+    "northwest",
+)
+
+
+def gust_strength(z: NDArray[np.float64]) -> str:
+    """``"light"`` (|Z| < 20), ``"moderate"`` (< 40) or ``"strong"``."""
+    mag = float(np.hypot(z[0], z[1]))
+    return "light" if mag < 20 else ("moderate" if mag < 40 else "strong")
+
+
+def windows(w: NDArray[np.float64], k: int) -> NDArray[np.float64]:
+    """``(T, k, n)`` windows ``w_{t..t+k-1}``, zero-padded past the end."""
+    T, n = w.shape
+    padded = np.concatenate([w, np.zeros((k, n))], axis=0)
+    return np.stack([padded[t : t + k] for t in range(T)])
+
+
+def build_scenario_library(env: RobotTracking, k: int = 10, episodes: int = 200, seed: int = 12345) -> ScenarioLibrary:
+    """Estimate the robot scenarios from ``episodes`` simulated historical episodes.
+
+    Each step ``t <= T-k`` of history is labelled with its ground-truth scenario (the compass
+    direction of the gust hitting at ``t``, or calm); a scenario's trajectory is the mean of the
+    windows ``w_{t..t+k-1}`` with that label. So ``w^north[0]`` holds the mean kick of a northern
+    gust and offsets ``j >= 1`` the mean of what follows (path increments, other gusts, ~0 on
+    average), i.e. the scenario for time ``t`` encodes the gust expected at offset 0.
+    """
+    rng = np.random.default_rng(seed)
+    wins: list[NDArray[np.float64]] = []
+    labels: list[str] = []
+    for _ in range(episodes):
+        ep = env.episode(rng)
+        win = windows(ep.w, k)
+        last = env.T - k
+        wins.append(win[: last + 1])
+        labels.extend(ep.labels[: last + 1])
+    return ScenarioLibrary.from_windows(
+        np.concatenate(wins),
+        labels,
+        SCENARIO_NAMES,
+        descriptions={CALM: "no gust at this step", **{d: f"a gust from the {d} hits at this step" for d in COMPASS}},
+        metadata={"env": "robot", "k": k, "history_episodes": episodes, "seed": seed, "T": env.T},
+    )
+
 
 TIMINGS: tuple[str, ...] = ("now", "next")
 STRENGTHS: tuple[str, ...] = ("light", "moderate", "strong")
