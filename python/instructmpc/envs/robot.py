@@ -13,7 +13,11 @@ and wind ``Z_t ~ U(-45, 45)^2`` at the gust steps ``{20, 25, 32, 35, 40, 84, 133
 
 Compass convention: axis 1 is east, axis 2 is north. The wind force on the velocity is
 ``-0.2 Z_t``, so ``Z_t`` points to where the wind comes *from*: ``Z = (0, +45)`` is a wind
-from the north that pushes the robot south. A gust's direction is the compass octant of ``Z_t``.
+from the north that pushes the robot south. A gust's direction is the compass octant of ``Z_t``
+(:func:`compass_direction`), which each episode records per step (:attr:`RobotEpisode.labels`).
+
+The plant knows no language: the texts that announce the gusts, the scenario sets estimated from
+its episodes and the tasks the language model is given live in :mod:`instructmpc.experiments.robot`.
 """
 
 from __future__ import annotations
@@ -23,9 +27,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from ..errors import InvalidArgumentError
+from ..errors import InvalidArgumentError, check_int
 
 __all__ = [
+    "CALM",
     "COMPASS",
     "GUST_STEPS",
     "RobotEpisode",
@@ -34,7 +39,9 @@ __all__ = [
 ]
 
 GUST_STEPS: tuple[int, ...] = (20, 25, 32, 35, 40, 84, 133, 145, 158, 215)
+#: The compass octants, counter-clockwise from east (the order of :func:`compass_direction`'s angle bins).
 COMPASS: tuple[str, ...] = ("east", "northeast", "north", "northwest", "west", "southwest", "south", "southeast")
+#: The label of a step without a gust.
 CALM = "calm"
 
 
@@ -52,8 +59,8 @@ class RobotEpisode:
         wind: ``(T, 2)`` wind ``Z_t`` (east, north).
         w: ``(T, 4)`` disturbances ``w_t`` of the error dynamics.
         gusts: the gust steps of this episode.
-        labels: ``(T,)`` the ground-truth scenario at each step (a direction at a gust step,
-            ``"calm"`` otherwise).
+        labels: ``(T,)`` at each step the compass octant the gust comes from (a gust step) or
+            ``"calm"``; the direction-only scenario set of the experiments uses these names.
     """
 
     wind: NDArray[np.float64]
@@ -75,8 +82,7 @@ class RobotTracking:
     noise_bound: float = 2.0
 
     def __post_init__(self) -> None:
-        if not isinstance(self.T, int) or self.T < 1:
-            raise InvalidArgumentError("T", f"must be a positive int, got {self.T!r}")
+        check_int("T", self.T)
 
     @property
     def A(self) -> NDArray[np.float64]:
@@ -122,7 +128,7 @@ class RobotTracking:
         return w
 
     def episode(self, rng: np.random.Generator) -> RobotEpisode:
-        """Sample one episode (wind, disturbances, ground-truth labels)."""
+        """Sample one episode (wind, disturbances, the gust direction of each step)."""
         wind = self.sample_wind(rng)
         gusts = tuple(g for g in self.gust_steps if g < self.T)
         labels = [CALM] * self.T

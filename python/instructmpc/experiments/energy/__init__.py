@@ -3,6 +3,8 @@
 Modules, by job:
 
 - :mod:`.config`: :class:`EnergyConfig`, the method rows;
+- :mod:`.contexts`: the daily context sentences, their paraphrase families, the tasks and the
+  scenario names;
 - :mod:`.data`: the record, loads, contexts, chronological scenarios (:class:`ChronoScenarios`);
 - :mod:`.controllers`: the battery controllers the loop drives (certainty-equivalent and
   scenario-weighted);

@@ -1,6 +1,9 @@
 """``instructmpc robot``: the paper's Application 1 (robot tracking under wind gusts), built on
 :class:`instructmpc.InstructMPC`.
 
+- :mod:`.texts`: the task lines, the context generator, few-shot examples;
+- :mod:`.scenarios`: the scenario sets (the paper's direction-only one, the factored one);
+- :mod:`.application`: the plant, texts and scenarios as one namespace;
 - :mod:`.config`: the experiment's settings;
 - :mod:`.runner`: the methods on the seeded episodes, resume;
 - :mod:`.report`: CSV tables and plots;

@@ -9,11 +9,8 @@ from __future__ import annotations
 
 from ...envs.robot import CALM, COMPASS, GUST_STEPS, RobotEpisode, RobotTracking, compass_direction
 from .scenarios import (
-    DIRECTION_TASK,
     SCENARIO_NAMES,
-    STRENGTH_TASK,
     STRENGTHS,
-    TIMING_TASK,
     TIMINGS,
     FactoredScenarios,
     build_factored_scenarios,
@@ -26,8 +23,11 @@ from .texts import (
     _ADJ as _ADJ,  # the adjective of each direction, which test_robot checks the sentences against
 )
 from .texts import (
+    DIRECTION_TASK,
     HELD_OUT_FAMILIES,
     ROBOT_TASK,
+    STRENGTH_TASK,
+    TIMING_TASK,
     TRAIN_FAMILIES,
     LabelledContexts,
     RobotContextGenerator,

@@ -145,9 +145,9 @@ class RobotExperiment:
             return LanguageToDistribution(self.direction_library, R.ROBOT_TASK, backend, **kw)
         fs = self.factored
         modules = {
-            "direction": LanguageToDistribution(fs.direction_library, F.DIRECTION_TASK, backend, **kw),
-            "timing": LanguageToDistribution(fs.timing_trajectories, F.TIMING_TASK, backend, **kw),
-            "strength": LanguageToDistribution(fs.strength_trajectories, F.STRENGTH_TASK, backend, **kw),
+            "direction": LanguageToDistribution(fs.direction_library, R.DIRECTION_TASK, backend, **kw),
+            "timing": LanguageToDistribution(fs.timing_trajectories, R.TIMING_TASK, backend, **kw),
+            "strength": LanguageToDistribution(fs.strength_trajectories, R.STRENGTH_TASK, backend, **kw),
         }
         return JointL2D(modules, trajectories=fs.joint)
 

@@ -1,8 +1,10 @@
-"""Robot scenarios that carry what the text says: a gust's direction, timing and strength.
+"""The robot's scenario sets, estimated from simulated history of the plant (:mod:`instructmpc.envs.robot`).
 
-The paper's scenario set (one scenario per compass direction, "a gust hits *now*", plus calm;
-:func:`instructmpc.envs.robot.build_scenario_library`) cannot use a gust announced one step ahead
-(the only right answer then is ``calm``) nor its announced strength. Here a scenario is
+The paper's set (:func:`build_scenario_library`): one scenario per compass direction, "a gust
+hits *now*", plus calm (:data:`SCENARIO_NAMES`). It cannot use a gust announced one step ahead
+(the only right answer then is ``calm``) nor its announced strength.
+
+The factored set (:func:`build_factored_scenarios`) carries what the text says: a scenario is
 ``(direction, timing, strength)``: the gust comes from ``direction`` (8 compass octants, or
 ``calm``), hits ``now`` (offset 0 of the window) or ``next`` step (offset 1), and is ``light``
 (|Z| < 20), ``moderate`` (< 40) or ``strong``. The three factors are scored by three L2D modules
@@ -19,16 +21,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ...envs.robot import CALM, COMPASS, RobotEpisode, RobotTracking, compass_direction
-from ...l2d.errors import InvalidArgumentError
+from ...errors import InvalidArgumentError
 from ...l2d.scenarios import ScenarioLibrary
 
 __all__ = [
-    "DIRECTION_TASK",
     "SCENARIO_NAMES",
     "STRENGTHS",
-    "STRENGTH_TASK",
     "TIMINGS",
-    "TIMING_TASK",
     "FactoredScenarios",
     "build_factored_scenarios",
     "build_scenario_library",
@@ -93,11 +92,6 @@ def build_scenario_library(env: RobotTracking, k: int = 10, episodes: int = 200,
 
 TIMINGS: tuple[str, ...] = ("now", "next")
 STRENGTHS: tuple[str, ...] = ("light", "moderate", "strong")
-DIRECTION_TASK = (
-    "Robot wind forecast: name the direction a gust announced for this step or the next one comes from, or calm"
-)
-TIMING_TASK = "Robot wind forecast: does the announced gust hit the robot now, at this step, or next, one step later"
-STRENGTH_TASK = "Robot wind forecast: how strong is the announced gust: light, moderate or strong"
 
 
 def factored_labels(ep: RobotEpisode, wind: NDArray[np.float64] | None = None) -> list[tuple[str, str, str]]:
@@ -148,7 +142,7 @@ def build_factored_scenarios(
     env: RobotTracking, k: int = 10, episodes: int = 200, seed: int = 12345
 ) -> FactoredScenarios:
     """Estimate the factored scenarios from ``episodes`` simulated historical episodes (the same
-    history as :func:`~instructmpc.envs.robot.build_scenario_library` for equal arguments)."""
+    history as :func:`build_scenario_library` for equal arguments)."""
     rng = np.random.default_rng(seed)
     dirs = SCENARIO_NAMES
     S = (len(dirs), len(TIMINGS), len(STRENGTHS))

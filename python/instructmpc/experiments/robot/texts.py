@@ -1,4 +1,4 @@
-"""The robot's texts: the task line, the context generator (each gust as a sentence of one of
+"""The robot's texts: the task lines, the context generator (each gust as a sentence of one of
 several paraphrase families, some held out of fine-tuning, plus distractor sentences), the
 few-shot examples, and labelled evaluation contexts.
 """
@@ -11,13 +11,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ...envs.robot import RobotEpisode, RobotTracking, compass_direction
-from ...l2d.errors import InvalidArgumentError
+from ...errors import InvalidArgumentError, check_int, check_real
 from ...l2d.scenarios import ScenarioLibrary, scenario_distances
 from .scenarios import gust_strength
 
 __all__ = [
+    "DIRECTION_TASK",
     "HELD_OUT_FAMILIES",
     "ROBOT_TASK",
+    "STRENGTH_TASK",
+    "TIMING_TASK",
     "TRAIN_FAMILIES",
     "LabelledContexts",
     "RobotContextGenerator",
@@ -25,7 +28,14 @@ __all__ = [
     "few_shot_examples",
 ]
 
+#: Task line of the paper's direction-only scenario set.
 ROBOT_TASK = "Robot wind forecast: name the direction a gust hitting the robot at this step comes from, or calm"
+#: Task lines of the factored set's three L2D modules (direction, timing, strength).
+DIRECTION_TASK = (
+    "Robot wind forecast: name the direction a gust announced for this step or the next one comes from, or calm"
+)
+TIMING_TASK = "Robot wind forecast: does the announced gust hit the robot now, at this step, or next, one step later"
+STRENGTH_TASK = "Robot wind forecast: how strong is the announced gust: light, moderate or strong"
 _OPPOSITE = {
     "north": "south",
     "south": "north",
@@ -118,10 +128,8 @@ class RobotContextGenerator:
         bad = [f for f in self.families if f not in known]
         if not self.families or bad:
             raise InvalidArgumentError("families", f"unknown or empty families {bad}; known: {sorted(known)}")
-        if not (0.0 <= self.distractor_prob <= 1.0):
-            raise InvalidArgumentError("distractor_prob", f"must be in [0, 1], got {self.distractor_prob}")
-        if self.lead_steps < 0:
-            raise InvalidArgumentError("lead_steps", f"must be >= 0, got {self.lead_steps}")
+        check_real("distractor_prob", self.distractor_prob, minimum=0.0, maximum=1.0)
+        check_int("lead_steps", self.lead_steps, minimum=0)
 
     def gust_context(self, family: str, direction: str, strength: str, lead: int) -> str:
         """The sentence of one gust ``lead`` steps ahead (no distractor)."""
