@@ -4,9 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-
-from ...errors import InvalidParameterError
+from ...errors import InvalidParameterError, check_int, check_real
 from ...theory import LOSSES
 
 __all__ = ["LdRow", "RegretConfig", "RegretRow"]
@@ -30,15 +28,13 @@ class RegretConfig:
     def __post_init__(self) -> None:
         if not self.T_values or min(self.T_values) < 2:
             raise InvalidParameterError("T_values", f"need T >= 2, got {self.T_values}")
-        if self.episodes < 1:
-            raise InvalidParameterError("episodes", f"must be >= 1, got {self.episodes}")
+        check_int("episodes", self.episodes, error=InvalidParameterError)
         for loss in self.losses:
             if loss not in LOSSES:
                 raise InvalidParameterError("losses", f"unknown loss {loss!r}; choose from {LOSSES}")
-        if any(k < 1 for k in self.fixed_k):
-            raise InvalidParameterError("fixed_k", f"horizons must be >= 1, got {self.fixed_k}")
-        if not (np.isfinite(self.radius_scale) and self.radius_scale > 0):
-            raise InvalidParameterError("radius_scale", f"must be finite and > 0, got {self.radius_scale}")
+        for k in self.fixed_k:
+            check_int("fixed_k", k, error=InvalidParameterError)
+        check_real("radius_scale", self.radius_scale, minimum=0.0, strict_minimum=True, error=InvalidParameterError)
 
 
 @dataclass(frozen=True)
