@@ -6,7 +6,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from ...envs.energy import PvSystemConfig, RintParams, Tariff
-from ...l2d.errors import InvalidArgumentError
+from ...errors import InvalidArgumentError, check_int, check_real
 
 __all__ = ["EVENT_PROBS", "HOURS", "LM_METHODS", "METHODS", "NO_LM_METHODS", "EnergyConfig"]
 
@@ -91,23 +91,19 @@ class EnergyConfig:
 
     def __post_init__(self) -> None:
         for name in ("days", "horizon", "season_window", "min_class_days", "dpo_threshold", "dpo_steps", "dpo_batch"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise InvalidArgumentError(name, f"must be a positive int, got {v!r}")
+            check_int(name, getattr(self, name))
         if self.horizon > 2 * HOURS - 1:
             raise InvalidArgumentError(
                 "horizon", f"must be at most {2 * HOURS - 1} (today and tomorrow), got {self.horizon}"
             )
-        if not 0.0 <= self.soc0 <= 1.0:
-            raise InvalidArgumentError("soc0", f"must lie in [0, 1], got {self.soc0}")
+        check_real("soc0", self.soc0, minimum=0.0, maximum=1.0)
         if self.grid_serve_rule not in ("mean", "max"):
             raise InvalidArgumentError("grid_serve_rule", f"must be 'mean' or 'max', got {self.grid_serve_rule!r}")
         if self.pair_rule not in ("hardest", "best_vs_rest", "all"):
             raise InvalidArgumentError(
                 "pair_rule", f"must be 'hardest', 'best_vs_rest' or 'all', got {self.pair_rule!r}"
             )
-        if not isinstance(self.burn_in_days, int) or self.burn_in_days < 1:
-            raise InvalidArgumentError("burn_in_days", f"must be an int >= 1, got {self.burn_in_days!r}")
+        check_int("burn_in_days", self.burn_in_days)
 
     def to_json(self) -> dict[str, Any]:
         """A JSON-able dict of every field (nested dataclasses as dicts)."""

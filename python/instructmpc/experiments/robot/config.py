@@ -5,8 +5,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
+from ...errors import InvalidArgumentError, check_int, check_real
 from ...finetune.dpo import DpoSettings
-from ...l2d.errors import InvalidArgumentError
 
 __all__ = ["CALIBRATION_CONTEXTS", "RobotExperimentConfig"]
 
@@ -86,26 +86,16 @@ class RobotExperimentConfig:
             "ogd_components",
             "ogd_basis_episodes",
         ):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise InvalidArgumentError(name, f"must be a positive int, got {v!r}")
+            check_int(name, getattr(self, name))
         for name in ("max_warmup_episodes", "heldout_episodes", "lead_steps"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
-                raise InvalidArgumentError(name, f"must be an int >= 0, got {v!r}")
-        if self.dpo_rounds is not None and (not isinstance(self.dpo_rounds, int) or self.dpo_rounds < 0):
-            raise InvalidArgumentError("dpo_rounds", f"must be None or an int >= 0, got {self.dpo_rounds!r}")
+            check_int(name, getattr(self, name), minimum=0)
+        check_int("dpo_rounds", self.dpo_rounds, minimum=0, allow_none=True)
         if self.horizon > self.T:
             raise InvalidArgumentError("horizon", f"must be <= T = {self.T}, got {self.horizon}")
         if self.scenario_set not in ("factored", "direction"):
             raise InvalidArgumentError("scenario_set", f"must be 'factored' or 'direction', got {self.scenario_set!r}")
-        r = self.ogd_radius_scale
-        if isinstance(r, bool) or not isinstance(r, (int, float)) or not (1.0 <= r < float("inf")):
-            raise InvalidArgumentError(
-                "ogd_radius_scale", f"must be a finite number >= 1 (the ball holds Θ_0), got {r!r}"
-            )
-        if not (0.0 <= self.distractor_prob <= 1.0):
-            raise InvalidArgumentError("distractor_prob", f"must be in [0, 1], got {self.distractor_prob!r}")
+        check_real("ogd_radius_scale", self.ogd_radius_scale, minimum=1.0)  # >= 1: the ball holds Θ_0
+        check_real("distractor_prob", self.distractor_prob, minimum=0.0, maximum=1.0)
 
     @classmethod
     def quick(cls, **overrides: Any) -> RobotExperimentConfig:
