@@ -39,7 +39,7 @@ def main() -> None:
     if args.contexts < 1:
         ap.error(f"--contexts must be >= 1, got {args.contexts}")
 
-    from instructmpc.envs import robot as R
+    from instructmpc.experiments.robot import application as R
     from instructmpc.finetune import DpoSettings, PreferencePair, PreferenceStore, dpo_round
 
     env = R.RobotTracking()

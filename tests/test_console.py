@@ -29,7 +29,7 @@ from instructmpc.console import MAX_INSTRUCTION_CHARS, ConsoleConfig, create_app
 from instructmpc.console import server as console_server
 from instructmpc.console.app import MAX_BODY_BYTES, STATIC_DIR
 from instructmpc.console.robot_app import INITIAL_CONTEXT
-from instructmpc.envs import robot as R
+from instructmpc.experiments.robot import application as R
 from instructmpc.finetune.dpo import DpoSettings
 from instructmpc.l2d.errors import InvalidArgumentError
 

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from ..envs import robot as R
+from ..experiments.robot import application as R
 from .apps import AppEpisode
 
 if TYPE_CHECKING:

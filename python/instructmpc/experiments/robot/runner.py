@@ -42,10 +42,10 @@ from numpy.typing import NDArray
 from ..._core import LqMpc
 from ..._durable import atomic_savez, atomic_write_text
 from ...control import perfect_predictions, zero_predictions
-from ...envs import robot as R
-from ...envs import robot_scenarios as F
 from ...l2d.errors import InvalidArgumentError
 from ..progress import progress
+from . import application as R
+from . import scenarios as F
 from .config import CALIBRATION_CONTEXTS, RobotExperimentConfig
 
 __all__ = ["METHODS", "CrashForTest", "EpisodeResult", "RobotExperiment"]
@@ -145,9 +145,9 @@ class RobotExperiment:
             return LanguageToDistribution(self.direction_library, R.ROBOT_TASK, backend, **kw)
         fs = self.factored
         modules = {
-            "direction": LanguageToDistribution(fs.direction_library, F.DIRECTION_TASK, backend, **kw),
-            "timing": LanguageToDistribution(fs.timing_trajectories, F.TIMING_TASK, backend, **kw),
-            "strength": LanguageToDistribution(fs.strength_trajectories, F.STRENGTH_TASK, backend, **kw),
+            "direction": LanguageToDistribution(fs.direction_library, R.DIRECTION_TASK, backend, **kw),
+            "timing": LanguageToDistribution(fs.timing_trajectories, R.TIMING_TASK, backend, **kw),
+            "strength": LanguageToDistribution(fs.strength_trajectories, R.STRENGTH_TASK, backend, **kw),
         }
         return JointL2D(modules, trajectories=fs.joint)
 
