@@ -8,11 +8,11 @@
 - :mod:`.training`: pair selection for a round, inline and background rounds.
 """
 
+from ..l2d.joint import JointL2D
 from .affine_head import AffineHead, OgdSettings
 from .errors import LoopError, LoopInputError, LoopStateError, RunDirMismatchError, TrainingFailedWarning
 from .forecast import Forecast
 from .instructmpc import InstructMPC, ScenarioController
-from .joint import JointL2D
 from .rundir import RunDir
 from .training import select_pairs
 

@@ -25,10 +25,10 @@ from ..finetune.dpo import DpoSettings
 from ..finetune.pairs import PreferencePair, preference_pairs
 from ..l2d.core import LanguageToDistribution, sanitize_context
 from ..l2d.errors import InvalidArgumentError
+from ..l2d.joint import JointL2D
 from .affine_head import AffineHead
 from .errors import LoopInputError, LoopStateError, TrainingFailedWarning
 from .forecast import Forecast
-from .joint import JointL2D
 from .rundir import RunDir
 from .training import BackgroundTrainer, RoundResult, run_round
 
