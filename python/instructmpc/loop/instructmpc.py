@@ -29,7 +29,7 @@ from ..l2d.joint import JointL2D
 from .affine_head import AffineHead
 from .errors import LoopInputError, LoopStateError, TrainingFailedWarning
 from .forecast import Forecast
-from .rundir import RunDir
+from .rundir import RunDir, _MemoryStore
 from .training import BackgroundTrainer, RoundResult, run_round
 
 __all__ = ["InstructMPC", "ScenarioController"]
@@ -637,23 +637,3 @@ def _is_served(backend: Any) -> bool:
 def first_module_max_chars(modules: Mapping[str, LanguageToDistribution]) -> int:
     """The context length limit the modules share (their smallest ``max_context_chars``)."""
     return min(m.max_context_chars for m in modules.values())
-
-
-class _MemoryStore:
-    """The :class:`~instructmpc.finetune.PreferenceStore` interface without a file (run_dir=None)."""
-
-    def __init__(self) -> None:
-        self._pairs: list[PreferencePair] = []
-        self._keys: set[str] = set()
-
-    def append(self, pairs: Sequence[PreferencePair]) -> int:
-        new = [p for p in pairs if p.key not in self._keys]
-        self._keys.update(p.key for p in new)
-        self._pairs.extend(new)
-        return len(new)
-
-    def pairs(self) -> list[PreferencePair]:
-        return list(self._pairs)
-
-    def __len__(self) -> int:
-        return len(self._pairs)

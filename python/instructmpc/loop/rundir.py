@@ -21,13 +21,14 @@ import hashlib
 import json
 import os
 import warnings
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from .._durable import atomic_write_text, fsync_dir
+from ..finetune.pairs import PreferencePair
 from ..finetune.store import PreferenceStore
 from .errors import RunDirMismatchError
 
@@ -173,3 +174,23 @@ class RunDir:
     @property
     def pairs(self) -> int:
         return sum(len(s) for s in self.stores.values())
+
+
+class _MemoryStore:
+    """The :class:`~instructmpc.finetune.PreferenceStore` interface without a file (run_dir=None)."""
+
+    def __init__(self) -> None:
+        self._pairs: list[PreferencePair] = []
+        self._keys: set[str] = set()
+
+    def append(self, pairs: Sequence[PreferencePair]) -> int:
+        new = [p for p in pairs if p.key not in self._keys]
+        self._keys.update(p.key for p in new)
+        self._pairs.extend(new)
+        return len(new)
+
+    def pairs(self) -> list[PreferencePair]:
+        return list(self._pairs)
+
+    def __len__(self) -> int:
+        return len(self._pairs)
