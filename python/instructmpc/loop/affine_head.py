@@ -39,9 +39,10 @@ from .._durable import atomic_savez
 from ..l2d.errors import InvalidArgumentError
 from .errors import LoopInputError, LoopStateError, RunDirMismatchError
 
-__all__ = ["AffineHead", "FeatureMap", "OgdSettings"]
+__all__ = ["STATE_FILE", "AffineHead", "FeatureMap", "OgdSettings"]
 
-_STATE = "head.npz"
+#: The file an AffineHead's state is saved to (in a directory, or a run directory).
+STATE_FILE = "head.npz"
 _LOSSES = ("tailored", "mse", "mae")
 
 
@@ -310,11 +311,11 @@ class AffineHead:
 
     def save(self, path: str | os.PathLike[str]) -> Path:
         """Write :meth:`state` atomically to ``<path>/head.npz`` (``path`` a directory)."""
-        return atomic_savez(Path(path) / _STATE, **self.state())
+        return atomic_savez(Path(path) / STATE_FILE, **self.state())
 
     def load(self, path: str | os.PathLike[str]) -> bool:
         """Restore ``<path>/head.npz`` if it exists (``False`` if not); see :meth:`restore`."""
-        f = Path(path) / _STATE
+        f = Path(path) / STATE_FILE
         if not f.exists():
             return False
         with np.load(f, allow_pickle=False) as z:

@@ -1,40 +1,38 @@
 """``InstructMPC``: the paper's Algorithm 1 as one object you put on your own plant.
 
-At each step ``act(x, context)`` turns the context into ``p(s | c_t)`` (the L2D, cached by
-context), builds the forecast (probabilities, scenario trajectories, ``ŵ = p @ W``) and asks the
-controller for ``u``. ``observe(w_t)`` reveals the disturbance that really happened; once
-``w_{s..s+k-1}`` is known (at ``t = s + k - 1``, or with a shorter window at the episode's end),
-the distance rule ranks the scenarios for step ``s`` and, if its context is new, the preference
-pairs go durably to the store. Every ``threshold`` new pairs a DPO round fine-tunes the language
-model (inline, or in a background worker while control goes on with the previous adapter).
+At each step ``act(x, context)`` turns the context into a forecast (the forecaster:
+``p(s | c_t)`` from the L2D, cached by context, the scenario trajectories and ``ŵ = p @ W``; or
+an affine head's ``Θ φ(c_t)``), lets the learners adjust it and asks the controller for ``u``.
+``observe(w_t)`` reveals the disturbance that really happened; once ``w_{s..s+k-1}`` is known (at
+``t = s + k - 1``, or with a shorter window at the episode's end) the step's window goes to the
+learners (:mod:`.learner`): the DPO learner turns it into preference pairs and runs a DPO round
+every ``threshold`` new pairs; the head learner takes its online step.
 """
 
 from __future__ import annotations
 
 import os
-import warnings
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Literal, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .._core import LqMpc
+from ..errors import InvalidArgumentError, LoopInputError, LoopStateError, check_int
 from ..finetune.dpo import DpoSettings
-from ..finetune.pairs import PreferencePair, preference_pairs
-from ..l2d.core import LanguageToDistribution, sanitize_context
-from ..l2d.errors import InvalidArgumentError
-from ..l2d.joint import JointL2D
-from .affine_head import AffineHead
-from .errors import LoopInputError, LoopStateError, TrainingFailedWarning
+from ..finetune.pairs import PreferencePair
+from ..l2d.backend import ScoringBackend
+from .dpo_learner import DpoLearner, DpoLearnerSettings, PairRule, Training
 from .forecast import Forecast
-from .rundir import RunDir, _MemoryStore
-from .training import BackgroundTrainer, RoundResult, run_round
+from .forecasters import HeadForecaster, L2DLike, make_forecaster
+from .head_learner import HeadLearner
+from .learner import Learner
+from .rundir import MemoryRunDir, RunDir, RunStorage
+from .steps import OpenWindows, StepRecord
 
 __all__ = ["InstructMPC", "ScenarioController"]
-
-PairRule = Literal["hardest", "best_vs_rest", "all"]
 
 
 @runtime_checkable
@@ -44,21 +42,10 @@ class ScenarioController(Protocol):
     :class:`~instructmpc.LqMpc` is accepted as it is (it gets ``forecast.mean``).
     """
 
-    horizon: int
+    @property
+    def horizon(self) -> int: ...
 
-    def act(self, x: Any, forecast: Forecast) -> Any: ...
-
-
-@dataclass
-class _Step:
-    """What the loop remembers of an acted step until its window is revealed."""
-
-    t: int
-    context: str
-    probabilities: dict[str, NDArray[np.float64]]  # per module (S_i,)
-    trajectories: dict[str, NDArray[np.float64]]  # per module (S_i, k, n)
-    joint: NDArray[np.float64]  # (S, k, n)
-    baseline: NDArray[np.float64] | None
+    def act(self, x: NDArray[np.float64], forecast: Forecast) -> ArrayLike: ...
 
 
 class InstructMPC:
@@ -101,155 +88,93 @@ class InstructMPC:
 
     def __init__(
         self,
-        controller: Any,
-        l2d: LanguageToDistribution | JointL2D,
+        controller: LqMpc | ScenarioController,
+        l2d: L2DLike,
         run_dir: str | os.PathLike[str] | None,
         *,
         threshold: int = 240,
         rounds: int | None = None,
         dpo: DpoSettings | None = None,
         learning: bool = True,
-        training: Literal["inline", "background"] = "inline",
+        training: Training = "inline",
         pair_rule: PairRule = "hardest",
         pairs_per_step: int | None = 2,
         balance: bool = False,
         replay: int | None = None,
         episode_length: int | None = None,
-        train_backend: Any = None,
+        train_backend: ScoringBackend | None = None,
     ) -> None:
-        from .._core import LqMpc
-
-        self._head: AffineHead | None = l2d if isinstance(l2d, AffineHead) else None
-        if isinstance(controller, LqMpc):
-            self._lq = True
-        elif isinstance(getattr(controller, "horizon", None), int) and callable(getattr(controller, "act", None)):
-            self._lq = False
-        else:
+        if not isinstance(controller, LqMpc) and not (
+            isinstance(getattr(controller, "horizon", None), int) and callable(getattr(controller, "act", None))
+        ):
             raise InvalidArgumentError(
                 "controller", "expected an LqMpc or an object with .horizon (int) and .act(x, forecast)"
             )
-        if self._head is not None:
-            self._modules: dict[str, LanguageToDistribution] = {}
-            self._joint: JointL2D | None = None
-        elif isinstance(l2d, JointL2D):
-            self._modules = dict(l2d.modules)
-            self._joint = l2d
-        elif isinstance(l2d, LanguageToDistribution):
-            self._modules = {"": l2d}
-            self._joint = None
-        else:
-            raise InvalidArgumentError(
-                "l2d", f"expected a LanguageToDistribution, a JointL2D or an AffineHead, got {type(l2d).__name__}"
-            )
+        self._forecaster = make_forecaster(l2d)
         self.controller = controller
         self.l2d = l2d
         self.horizon = int(controller.horizon)
-        first = next(iter(self._modules.values()), None)
-        self.k: int = self._head.k if self._head is not None else int(first.trajectories.shape[1])  # type: ignore[union-attr]
-        self.n: int = self._head.n if self._head is not None else int(first.trajectories.shape[2])  # type: ignore[union-attr]
+        self.k: int = self._forecaster.k
+        self.n: int = self._forecaster.n
         if self.k < self.horizon:
             raise InvalidArgumentError(
                 "l2d", f"scenario trajectories have k = {self.k} steps, the controller's horizon is {self.horizon}"
             )
-        if not isinstance(threshold, int) or isinstance(threshold, bool) or threshold < 1:
-            raise InvalidArgumentError("threshold", f"must be a positive int, got {threshold!r}")
-        for name, v in (
-            ("rounds", rounds),
-            ("pairs_per_step", pairs_per_step),
-            ("replay", replay),
-            ("episode_length", episode_length),
-        ):
-            if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < (0 if name == "rounds" else 1)):
-                raise InvalidArgumentError(name, f"must be None or an int >= {0 if name == 'rounds' else 1}, got {v!r}")
-        if training not in ("inline", "background"):
-            raise InvalidArgumentError("training", f"must be 'inline' or 'background', got {training!r}")
-        if pair_rule not in ("hardest", "best_vs_rest", "all"):
-            raise InvalidArgumentError("pair_rule", f"must be 'hardest', 'best_vs_rest' or 'all', got {pair_rule!r}")
+        settings = DpoLearnerSettings(
+            threshold=threshold, rounds=rounds, dpo=DpoSettings() if dpo is None else dpo, training=training,
+            pair_rule=pair_rule, pairs_per_step=pairs_per_step, balance=balance, replay=replay,
+        )  # fmt: skip
+        self.episode_length = check_int("episode_length", episode_length, allow_none=True)
         if training == "background" and run_dir is None:
             raise InvalidArgumentError(
                 "training", "background rounds need a run_dir (the adapter is handed over on disk)"
             )
-        dpo = DpoSettings() if dpo is None else dpo
-        if not isinstance(dpo, DpoSettings):
-            raise InvalidArgumentError("dpo", f"expected a DpoSettings, got {type(dpo).__name__}")
-        self.threshold, self.max_rounds, self.dpo = threshold, rounds, dpo
-        self.learning, self.training = bool(learning), training
-        self.pair_rule, self.pairs_per_step, self.balance, self.replay = (
-            pair_rule,
-            pairs_per_step,
-            bool(balance),
-            replay,
-        )
-        self.episode_length = episode_length
-        self._served = first is not None and _is_served(first.backend)
-        self.train_backend = train_backend
         if train_backend is not None and not hasattr(train_backend, "model"):
             raise InvalidArgumentError("train_backend", "must be a local backend with a model (e.g. HFCausalLMBackend)")
-        if self._served and self.learning and train_backend is None:
-            warnings.warn(
-                "the L2D scores with a served model and no train_backend was given: no DPO rounds "
-                "(pass train_backend=HFCausalLMBackend(<the same model>) to fine-tune)",
-                TrainingFailedWarning,
-                stacklevel=2,
-            )
-        settings = {
-            "threshold": threshold, "rounds": rounds, "training": training, "pair_rule": pair_rule,
-            "pairs_per_step": pairs_per_step, "balance": self.balance, "replay": replay,
-            "dpo": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(dpo).items()},
-        }  # fmt: skip
-        self._run: RunDir | None = None
-        self._mem_stores: dict[str, Any] = {}
-        self._mem_seen: set[str] = set()
-        self._mem_rounds: list[dict[str, Any]] = []
-        self._episodes = 0
-        if self._head is not None:
-            # the head learns by its own online step: no pairs, no DPO rounds; its state (Θ, step
-            # counter, pending gradients) is saved in run_dir at every episode end
-            self._head_dir: Path | None = None if run_dir is None else Path(run_dir)
-            if self._head_dir is not None:
-                self._head_dir.mkdir(parents=True, exist_ok=True)
-                if self._head.load(self._head_dir):
-                    self._episodes = self._head.episodes
-        elif run_dir is not None:
-            joint = None if self._joint is None or self._joint.explicit is None else self._joint.explicit
-            self._run = RunDir(run_dir, self._modules, settings, joint)
-            self._episodes = self._run.episodes
-            self._restore_adapter()
+        self.learning = bool(learning)
+        self._run: RunStorage = MemoryRunDir() if run_dir is None else RunDir(run_dir)
+        # the learner of this kind of l2d (a trust gate on the forecast would be added after it)
+        self._dpo: DpoLearner | None = None
+        if isinstance(self._forecaster, HeadForecaster):
+            learner: Learner = HeadLearner(self._forecaster.head, learning=self.learning)
         else:
-            self._mem_stores = {name: _MemoryStore() for name in self._modules}
-        self._trainer = BackgroundTrainer()
-        self._failed_at: int | None = None  # pairs count when the last round failed
+            self._dpo = DpoLearner(
+                self._forecaster.modules,
+                self._forecaster.joint,
+                settings,
+                learning=self.learning,
+                train_backend=train_backend,
+            )
+            learner = self._dpo
+        self._learners: tuple[Learner, ...] = (learner,)
+        resumed = [e for e in (lr.resume(self._run) for lr in self._learners) if e is not None]
+        self._episodes = resumed[0] if resumed else 0
         self._t = 0
-        self._pending: dict[int, _Step] = {}
-        self._w: dict[int, NDArray[np.float64]] = {}
-        self._acted: _Step | None = None
-        self._components: dict[int, dict[str, NDArray[np.float64]]] = {}
+        self._steps = 0
+        self._windows = OpenWindows(self.k)
+        self._acted: StepRecord | None = None
         self.last_forecast: Forecast | None = None
-        self.stats = {"steps": 0, "pairs_added": 0, "adapter_swaps": 0}
 
     # -- state ------------------------------------------------------------------------------
     @property
     def run_dir(self) -> Path | None:
         """The run directory, or ``None`` for an in-memory loop."""
-        return None if self._run is None else self._run.path
+        return self._run.path
 
     @property
-    def _stores(self) -> dict[str, Any]:
-        return self._run.stores if self._run is not None else self._mem_stores
-
-    @property
-    def _seen(self) -> set[str]:
-        return self._run.seen if self._run is not None else self._mem_seen
+    def learners(self) -> tuple[Learner, ...]:
+        """The learners, in the order the loop calls them."""
+        return self._learners
 
     @property
     def pairs(self) -> int:
         """Preference pairs in the store (all modules)."""
-        return sum(len(s) for s in self._stores.values())
+        return 0 if self._dpo is None else self._dpo.pairs
 
     @property
     def rounds(self) -> list[dict[str, Any]]:
         """Metadata of the finished DPO rounds (round index, pairs, per-module metrics)."""
-        return self._run.rounds() if self._run is not None else list(self._mem_rounds)
+        return [] if self._dpo is None else self._dpo.rounds
 
     @property
     def rounds_done(self) -> int:
@@ -259,7 +184,7 @@ class InstructMPC:
     @property
     def training_in_progress(self) -> bool:
         """Whether a background round is running."""
-        return self._trainer.busy
+        return self._dpo is not None and self._dpo.busy
 
     @property
     def episodes(self) -> int:
@@ -271,16 +196,22 @@ class InstructMPC:
         """The next step's index within the current episode."""
         return self._t
 
+    @property
+    def stats(self) -> dict[str, int]:
+        """``steps`` observed, preference ``pairs_added`` and DPO ``adapter_swaps`` (a snapshot)."""
+        learned = {"pairs_added": 0, "adapter_swaps": 0} if self._dpo is None else self._dpo.stats
+        return {"steps": self._steps, **learned}
+
     def stored_pairs(self) -> dict[str, list[PreferencePair]]:
         """``{module: pairs}`` (module ``""`` for a single L2D), oldest first."""
-        return {name: s.pairs() for name, s in self._stores.items()}
+        return {} if self._dpo is None else self._dpo.stored_pairs()
 
     def prefetch(self, contexts: Sequence[str]) -> None:
         """Score and cache contexts ahead of step-by-step use (e.g. a scripted feed)."""
         self.l2d.prefetch(list(contexts))
 
     # -- the loop ---------------------------------------------------------------------------
-    def act(self, x: ArrayLike, context: str, *, trajectories: Any = None) -> NDArray[np.float64]:
+    def act(self, x: ArrayLike, context: str, *, trajectories: object = None) -> NDArray[np.float64]:
         """One control step: context → ``p(s|c)`` → forecast → ``u``.
 
         Args:
@@ -297,33 +228,22 @@ class InstructMPC:
         Raises:
             LoopInputError: ``x`` not finite / not 1-D, ``context`` not a ``str``, bad ``trajectories``.
         """
-        self._poll_background()
-        xa = self._vector(x, "x", None)
+        for lr in self._learners:
+            lr.before_act()
+        xa = _vector(x, "x", None)
         if not isinstance(context, str):
             raise LoopInputError("context", f"must be a str, got {type(context).__name__}")
         if self._acted is not None:
             raise LoopStateError("x", "act() called twice without observe(w) in between")
-        if self._head is not None:
-            return self._act_head(xa, context, trajectories)
-        ctx = sanitize_context(context, first_module_max_chars(self._modules))
-        probs = {name: m.probabilities([ctx])[0] for name, m in self._modules.items()}
-        trajs, baseline = self._step_trajectories(trajectories)
-        if self._joint is not None:
-            p = self._joint.joint([probs[nm][None] for nm in self._modules])[0]
-            W = (
-                self._joint.combine()
-                if trajectories is None
-                else self._joint.combine([trajs[nm] for nm in self._modules], baseline)
-            )
-            names = self._joint.names
-        else:
-            p, W, names = probs[""], trajs[""], self._modules[""].names
         h = self.horizon if self.episode_length is None else max(0, min(self.horizon, self.episode_length - self._t))
-        Wh = W[:, :h]
-        forecast = Forecast(names, p, Wh, np.einsum("s,skn->kn", p, Wh), self._t, ctx)
+        step = self._forecaster.step(context, self._t, h, trajectories)
+        forecast = step.forecast
+        for lr in self._learners:
+            forecast = lr.forecast(step, forecast)
         self.last_forecast = forecast
-        u = self.controller.act(xa, forecast.mean) if self._lq else self.controller.act(xa, forecast)
-        self._acted = _Step(self._t, ctx, probs, trajs, W, baseline)
+        ctrl = self.controller
+        u = ctrl.act(xa, forecast.mean) if isinstance(ctrl, LqMpc) else ctrl.act(xa, forecast)
+        self._acted = step
         return np.asarray(u, dtype=np.float64)
 
     def observe(self, w: ArrayLike, *, components: Mapping[str, ArrayLike] | None = None) -> int:
@@ -349,30 +269,20 @@ class InstructMPC:
         """
         if self._acted is None:
             raise LoopStateError("w", "observe(w) called without a preceding act(x, context)")
-        wa = self._vector(w, "w", self.n)
+        wa = _vector(w, "w", self.n)
         comps: dict[str, NDArray[np.float64]] = {}
         if components is not None:
-            if self._joint is None or not isinstance(components, Mapping) or set(components) - set(self._modules):
+            modules = self._forecaster.modules
+            if self._forecaster.joint is None or not isinstance(components, Mapping) or set(components) - set(modules):
                 raise LoopInputError(
-                    "components", f"expected a mapping over the modules {sorted(self._modules)} (JointL2D only)"
+                    "components", f"expected a mapping over the modules {sorted(modules)} (JointL2D only)"
                 )
-            comps = {name: self._vector(v, f"components[{name!r}]", self.n) for name, v in components.items()}
-        step = self._acted
-        self._acted = None
-        t = step.t
+            comps = {name: _vector(v, f"components[{name!r}]", self.n) for name, v in components.items()}
+        step, self._acted = self._acted, None
         self._t += 1
-        self.stats["steps"] += 1
-        if self._head is not None:
-            self._head.observe(wa, learning=self.learning)
-            return 0
-        if not self.learning:
-            return 0
-        self._pending[t] = step
-        self._w[t] = wa
-        if comps:
-            self._components[t] = comps
-        s = t - self.k + 1
-        return self._reveal([s] if s >= 0 else [])
+        self._steps += 1
+        revealed = self._windows.add(step, wa, comps)
+        return sum(lr.observe(wa, revealed, self._episodes) for lr in self._learners)
 
     def end_episode(self) -> int:
         """End the episode: the steps whose windows were still open are revealed with the shorter
@@ -380,26 +290,17 @@ class InstructMPC:
         pairs added."""
         if self._acted is not None:
             raise LoopStateError("w", "end_episode() called after act() without observe(w)")
-        added = self._reveal(sorted(self._pending)) if self.learning and self._head is None else 0
-        if self._head is not None:
-            self._head.end_episode()
-            if self._head_dir is not None:
-                self._head.save(self._head_dir)
-        self._pending.clear()
-        self._w.clear()
-        self._components.clear()
+        revealed = self._windows.close()
+        added = sum(lr.end_episode(revealed, self._episodes) for lr in self._learners)
         self._t = 0
         self._episodes += 1
-        if self._run is not None:
-            self._run.set_episodes(self._episodes)
         return added
 
     def close(self, wait: bool = True) -> None:
         """Wait for a background round to finish (``wait``) and load its adapter; no new round
         starts, so when this returns no worker is running (with ``wait``)."""
-        if wait:
-            self._trainer.join()
-            self._poll_background(start_next=False)
+        for lr in self._learners:
+            lr.close(wait)
 
     def __enter__(self) -> InstructMPC:
         return self
@@ -407,233 +308,16 @@ class InstructMPC:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def _act_head(self, x: NDArray[np.float64], context: str, trajectories: Any) -> NDArray[np.float64]:
-        """:meth:`act` with an :class:`AffineHead`: the forecast's mean is ``Θ_t φ(c_t)``; its
-        probabilities and trajectories are the frozen L2D's (what the head started from)."""
-        head = self._head
-        assert head is not None
-        if trajectories is not None:
-            raise LoopInputError("trajectories", "an AffineHead predicts from its own parameters; pass none")
-        ctx = sanitize_context(context)
-        h = self.horizon if self.episode_length is None else max(0, min(self.horizon, self.episode_length - self._t))
-        phi, mean = head.act(ctx, h)
-        S = head.features.scenarios
-        forecast = Forecast(head.names, phi[:S].copy(), head.trajectories[:, :h], mean, self._t, ctx)
-        self.last_forecast = forecast
-        u = self.controller.act(x, forecast.mean) if self._lq else self.controller.act(x, forecast)
-        self._acted = _Step(self._t, ctx, {}, {}, head.trajectories, None)
-        return np.asarray(u, dtype=np.float64)
 
-    # -- pairs ------------------------------------------------------------------------------
-    def _reveal(self, steps: Sequence[int]) -> int:
-        T_end = max(self._w) + 1 if self._w else 0
-        new: dict[str, list[PreferencePair]] = {name: [] for name in self._modules}
-        new_seen: list[str] = []
-        for s in steps:
-            step = self._pending.pop(s, None)
-            if step is None:
-                continue
-            h = min(self.k, T_end - s)
-            if h < 1:
-                continue
-            window = np.stack([self._w[j] for j in range(s, s + h)])
-            comps = [self._components.get(j, {}) for j in range(s, s + h)]
-            self._w.pop(s, None)  # later windows start after s
-            self._components.pop(s, None)
-            if step.context in self._seen or step.context in new_seen:
-                continue
-            new_seen.append(step.context)
-            for name, pairs in self._pairs_for(step, window, comps, s).items():
-                new[name] += pairs
-        added = 0
-        for name, pairs in new.items():
-            if pairs:
-                added += self._stores[name].append(pairs)
-        if new_seen:
-            if self._run is not None:
-                self._run.add_seen(new_seen)
-            else:
-                self._mem_seen.update(new_seen)
-        self.stats["pairs_added"] += added
-        if added:
-            self._maybe_train()
-        return added
-
-    def _pairs_for(
-        self, step: _Step, window: NDArray[np.float64], comps: list[dict[str, NDArray[np.float64]]], s: int
-    ) -> dict[str, list[PreferencePair]]:
-        kw: dict[str, Any] = {
-            "strategy": self.pair_rule, "max_pairs": self.pairs_per_step, "episode": self._episodes, "t": s,
-        }  # fmt: skip
-        if self._joint is None:
-            m = self._modules[""]
-            return {
-                "": preference_pairs(
-                    step.context, window, m.names, step.trajectories[""], probabilities=step.probabilities[""], **kw
-                )
-            }
-        out: dict[str, list[PreferencePair]] = {}
-        h = len(window)
-        shape = self._joint.shape
-        d = np.sqrt(np.einsum("skn->s", (step.joint[:, :h] - window[None]) ** 2))
-        best = np.unravel_index(int(np.argmin(d)), shape)
-        for i, (name, m) in enumerate(self._modules.items()):
-            if all(name in c for c in comps):
-                win = np.stack([c[name] for c in comps])
-                traj = step.trajectories[name]
-            else:  # the module's alternatives, the other modules held at their best scenario
-                win = window
-                idx = [slice(None) if jj == i else int(b) for jj, b in enumerate(best)]
-                traj = step.joint.reshape(*shape, *step.joint.shape[1:])[tuple(idx)]
-            out[name] = preference_pairs(step.context, win, m.names, traj, probabilities=step.probabilities[name], **kw)
-        return out
-
-    # -- rounds -----------------------------------------------------------------------------
-    def _training_modules(self) -> dict[str, Any]:
-        """The modules DPO trains: the live ones, or views on ``train_backend`` (served L2D)."""
-        if not self._served:
-            return self._modules
-        return {name: m.with_backend(self.train_backend) for name, m in self._modules.items()}
-
-    def _install_adapter(self, path: Path) -> None:
-        """Put a finished round's adapter where scoring happens (the live model, or the server)."""
-        from ..l2d.adapters import install_adapter
-
-        l2ds: list[Any] = [*self._modules.values(), *([] if self._joint is None else [self._joint])]
-        if install_adapter(l2ds, path, train_backend=self.train_backend if self._served else None) == "local":
-            self._served = False
-
-    def _due(self) -> bool:
-        if not self.learning or self._trainer.busy or (self._served and self.train_backend is None):
-            return False
-        done = self.rounds_done
-        if self.max_rounds is not None and done >= self.max_rounds:
-            return False
-        if self._failed_at is not None and self.pairs < self._failed_at + self.threshold:
-            return False
-        return self.pairs >= self.threshold * (done + 1)
-
-    def _maybe_train(self) -> None:
-        if not self._due():
-            return
-        r = self.rounds_done + 1
-        kw: dict[str, Any] = {
-            "round_index": r, "replay": self.replay, "balance": self.balance, "pairs_total": self.pairs,
-            "adapter_dir": None if self._run is None else self._run.adapter_dir(r),
-        }  # fmt: skip
-        if self.training == "background":
-            self._trainer.start(self._training_modules(), self._stores, self.dpo, **kw)
-            return
-        try:
-            res = run_round(self._training_modules(), self._stores, self.dpo, **kw)
-        except (KeyboardInterrupt, SystemExit, MemoryError):
-            raise
-        except InvalidArgumentError:
-            raise
-        except Exception as exc:  # a failed round must not stop control; the pairs stay stored
-            self._round_failed(exc)
-            return
-        self._round_done(res, swap=self._served)
-
-    def _round_failed(self, exc: BaseException) -> None:
-        self._failed_at = self.pairs
-        warnings.warn(
-            f"DPO round {self.rounds_done + 1} failed ({type(exc).__name__}: {exc}); control goes on with the "
-            f"previous adapter, the {self.pairs} pairs are kept, the next attempt after {self.threshold} more pairs",
-            TrainingFailedWarning,
-            stacklevel=3,
-        )
-
-    def _round_done(self, res: RoundResult, *, swap: bool) -> None:
-        if self._run is None:
-            self._mem_rounds.append(
-                {"round": res.round_index, "pairs_in_store": self.pairs, "seconds": res.seconds, "metrics": res.metrics}
-            )
-        if swap and res.adapter is not None:
-            self._install_adapter(res.adapter)
-            self.stats["adapter_swaps"] += 1
-        for m in self._modules.values():
-            m.clear_cache()
-        self._failed_at = None
-
-    def _poll_background(self, start_next: bool = True) -> None:
-        res, err = self._trainer.poll()
-        if err is not None:
-            self._round_failed(err)
-        elif res is not None:
-            self._round_done(res, swap=True)
-            if start_next:  # pairs that arrived during the round may already make the next one due
-                self._maybe_train()
-
-    def _restore_adapter(self) -> None:
-        """On reopening a run directory: load the newest complete adapter."""
-        assert self._run is not None
-        rounds = self._run.rounds()
-        if not rounds:
-            return
-        if self._served and self.train_backend is None:
-            warnings.warn(
-                f"{self._run.path} holds {len(rounds)} DPO round(s) but the served L2D has no train_backend: "
-                "scoring with the server's model as it is",
-                TrainingFailedWarning,
-                stacklevel=3,
-            )
-            return
-        self._install_adapter(self._run.adapter_dir(len(rounds)))
-        for m in self._modules.values():
-            m.clear_cache()
-
-    # -- validation -------------------------------------------------------------------------
-    def _vector(self, v: Any, name: str, n: int | None) -> NDArray[np.float64]:
-        try:
-            a = np.asarray(v, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise LoopInputError(name, f"must be a numeric array: {exc}") from None
-        if a.ndim != 1 or (n is not None and a.shape[0] != n):
-            raise LoopInputError(name, f"expected shape ({n if n is not None else 'n'},), got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise LoopInputError(name, "contains NaN or infinity")
-        return a
-
-    def _step_trajectories(self, given: Any) -> tuple[dict[str, NDArray[np.float64]], NDArray[np.float64] | None]:
-        base = None if self._joint is None else self._joint.baseline
-        if given is None:
-            return {name: m.trajectories for name, m in self._modules.items()}, base
-        if self._joint is None:
-            return {"": self._traj(given, "trajectories", len(self._modules[""].names))}, None
-        if not isinstance(given, Mapping) or set(given) - set(self._modules) - {"baseline"}:
-            raise LoopInputError(
-                "trajectories", f"expected a mapping over the modules {sorted(self._modules)} (+ 'baseline')"
-            )
-        out = {
-            name: self._traj(given[name], f"trajectories[{name!r}]", len(m.names)) if name in given else m.trajectories
-            for name, m in self._modules.items()
-        }
-        if "baseline" in given:
-            b = np.asarray(given["baseline"], dtype=np.float64)
-            if b.shape != (self.k, self.n) or not np.all(np.isfinite(b)):
-                raise LoopInputError(
-                    "trajectories['baseline']", f"expected a finite ({self.k}, {self.n}) array, got {b.shape}"
-                )
-            base = b
-        return out, base
-
-    def _traj(self, v: Any, name: str, S: int) -> NDArray[np.float64]:
+def _vector(v: object, name: str, n: int | None) -> NDArray[np.float64]:
+    """``v`` as a finite ``(n,)`` float array (any length if ``n`` is ``None``); else
+    :class:`LoopInputError` naming ``name``."""
+    try:
         a = np.asarray(v, dtype=np.float64)
-        if a.shape != (S, self.k, self.n):
-            raise LoopInputError(name, f"expected shape ({S}, {self.k}, {self.n}), got {a.shape}")
-        if not np.all(np.isfinite(a)):
-            raise LoopInputError(name, "contains NaN or infinity")
-        return a
-
-
-def _is_served(backend: Any) -> bool:
-    """Whether ``backend`` scores on an inference server (no model in this process)."""
-    from ..l2d.served import ServedBackend
-
-    return isinstance(backend, ServedBackend)
-
-
-def first_module_max_chars(modules: Mapping[str, LanguageToDistribution]) -> int:
-    """The context length limit the modules share (their smallest ``max_context_chars``)."""
-    return min(m.max_context_chars for m in modules.values())
+    except (TypeError, ValueError) as exc:
+        raise LoopInputError(name, f"must be a numeric array: {exc}") from None
+    if a.ndim != 1 or (n is not None and a.shape[0] != n):
+        raise LoopInputError(name, f"expected shape ({n if n is not None else 'n'},), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise LoopInputError(name, "contains NaN or infinity")
+    return a

@@ -6,13 +6,20 @@ Layout of ``run_dir``::
                            loop's settings, episode counter (atomic rewrite)
     pairs.jsonl            preference pairs (one L2D), or pairs-<module>.jsonl (a JointL2D);
                            append-only, fsync per batch
-    seen.jsonl             contexts whose pairs were formed (the paper's "new context" rule);
-                           append-only, fsync per batch
+    seen.jsonl             contexts whose pairs were formed (this implementation's "new context"
+                           rule); append-only, fsync per batch
     adapters/round-NNNN/   the LoRA adapter after DPO round N, with instructmpc_adapter.json
                            (round metrics); written to a temporary sibling and renamed
+    head.npz               an AffineHead's state (Θ, τ, pending gradients; atomic rewrite); a
+                           head's run directory holds only this file
 
 The rounds done are the complete adapter directories: a crash during a round leaves no
 ``round-N`` and the round is redone; a crash after the rename keeps it.
+
+Two kinds with one interface (:class:`RunStorage`): :class:`RunDir` on disk, and
+:class:`MemoryRunDir` (``run_dir=None``) that keeps the same things in memory, so that nothing
+survives the process. Each file is opened by the learner it belongs to (the DPO learner opens
+``loop.json``, the stores and the seen contexts; the head learner reads and writes ``head.npz``).
 """
 
 from __future__ import annotations
@@ -21,21 +28,35 @@ import hashlib
 import json
 import os
 import warnings
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
+from numpy.typing import NDArray
 
-from .._durable import atomic_write_text, fsync_dir
+from .._durable import atomic_savez, atomic_write_text, fsync_dir
+from ..errors import RunDirMismatchError, TornLineWarning
 from ..finetune.pairs import PreferencePair
 from ..finetune.store import PreferenceStore
-from .errors import RunDirMismatchError
 
-__all__ = ["RunDir", "fingerprint"]
+if TYPE_CHECKING:
+    from ..l2d.core import LanguageToDistribution
+
+__all__ = [
+    "MemoryPairStore",
+    "MemoryRunDir",
+    "PairStore",
+    "RunDir",
+    "RunStorage",
+    "SeenContexts",
+    "fingerprint",
+]
 
 _LOOP = "loop.json"
+_SEEN = "seen.jsonl"
 _FORMAT = "instructmpc.loop/1"
+_FINGERPRINT_KEYS = ("scenarios", "trajectories_sha256", "prompt_sha256", "model")
 
 
 def _hash(a: Any) -> str:
@@ -43,10 +64,12 @@ def _hash(a: Any) -> str:
     return hashlib.sha256(arr.tobytes() + str(arr.shape).encode()).hexdigest()[:16]
 
 
-def fingerprint(modules: dict[str, Any], joint: Any = None) -> dict[str, Any]:
+def fingerprint(
+    modules: Mapping[str, LanguageToDistribution], joint: NDArray[np.float64] | None = None
+) -> dict[str, Any]:
     """What must not change between a run and its resumption: per module the scenario names, a
     hash of the scenario trajectories, the prompt prefix and the model's identity (and a hash of
-    explicit joint trajectories, if any)."""
+    explicit ``(S, k, n)`` joint trajectories, if any)."""
     out: dict[str, Any] = {}
     for name, m in modules.items():
         backend = m.backend
@@ -61,63 +84,100 @@ def fingerprint(modules: dict[str, Any], joint: Any = None) -> dict[str, Any]:
     return out
 
 
-class RunDir:
-    """Durable storage of one closed-loop run (see the module docstring for the layout)."""
+def _check_fingerprint(where: str, saved: dict[str, Any], now: dict[str, Any]) -> None:
+    """Raise :class:`RunDirMismatchError` naming the entries that differ between two fingerprints."""
+    if saved == now:
+        return
+    diff = sorted(
+        f"{mod}.{key}"
+        for mod in set(saved) | set(now)
+        for key in _FINGERPRINT_KEYS
+        if saved.get(mod, {}).get(key) != now.get(mod, {}).get(key)
+    )
+    raise RunDirMismatchError(
+        "run_dir",
+        f"{where} was written with another scenario set, prompt or model (differs: {', '.join(diff)}); "
+        "use a new run_dir",
+    )
 
-    def __init__(
-        self, path: str | os.PathLike[str], modules: dict[str, Any], settings: dict[str, Any], joint: Any = None
-    ) -> None:
-        self.path = Path(path)
-        self.path.mkdir(parents=True, exist_ok=True)
-        self.fingerprint = fingerprint(modules, joint)
-        meta_path = self.path / _LOOP
-        if meta_path.exists():
-            meta = json.loads(meta_path.read_text(encoding="utf-8"))
-            if meta.get("fingerprint") != self.fingerprint:
-                diff = sorted(
-                    f"{mod}.{key}"
-                    for mod in set(meta.get("fingerprint", {})) | set(self.fingerprint)
-                    for key in ("scenarios", "trajectories_sha256", "prompt_sha256", "model")
-                    if meta.get("fingerprint", {}).get(mod, {}).get(key) != self.fingerprint.get(mod, {}).get(key)
-                )
-                raise RunDirMismatchError(
-                    "run_dir",
-                    f"{self.path} was written with another scenario set, prompt or model (differs: {', '.join(diff)}); "
-                    "use a new run_dir",
-                )
-            self.meta = meta
-            self.meta["settings"] = settings
-        else:
-            self.meta = {"format": _FORMAT, "fingerprint": self.fingerprint, "settings": settings, "episodes": 0}
-            self.save()
-        single = list(modules) == [""]
-        self.stores = {
-            name: PreferenceStore(self.path / ("pairs.jsonl" if single else f"pairs-{name}.jsonl")) for name in modules
-        }
-        self.seen_path = self.path / "seen.jsonl"
-        self.seen: set[str] = self._load_seen()
-        self.adapters = self.path / "adapters"
 
-    # -- loop.json ------------------------------------------------------------------------
-    def save(self) -> None:
-        """Rewrite ``loop.json`` atomically."""
-        atomic_write_text(self.path / _LOOP, json.dumps(self.meta, indent=1, default=float))
+# -- the pieces both kinds hand out ---------------------------------------------------------
+class PairStore(Protocol):
+    """An append-only, de-duplicating store of preference pairs
+    (:class:`~instructmpc.finetune.PreferenceStore` on disk, :class:`MemoryPairStore` in memory)."""
 
-    @property
-    def episodes(self) -> int:
-        return int(self.meta.get("episodes", 0))
+    def append(self, pairs: Sequence[PreferencePair]) -> int:
+        """Add the pairs whose key is new; returns how many were added."""
+        ...
 
-    def set_episodes(self, n: int) -> None:
-        self.meta["episodes"] = int(n)
-        self.save()
+    def pairs(self) -> list[PreferencePair]:
+        """The stored pairs, oldest first."""
+        ...
 
-    # -- seen contexts --------------------------------------------------------------------
-    def _load_seen(self) -> set[str]:
-        if not self.seen_path.exists():
-            self.seen_path.touch()
-            fsync_dir(self.path)
+    def __len__(self) -> int: ...
+
+
+class SeenContexts(Protocol):
+    """The contexts whose preference pairs have been formed (each gives pairs once)."""
+
+    def __contains__(self, context: object) -> bool: ...
+
+    def add(self, contexts: Iterable[str]) -> None:
+        """Record contexts (durably, on disk) whose pairs have been formed."""
+        ...
+
+
+class MemoryPairStore:
+    """The :class:`~instructmpc.finetune.PreferenceStore` interface without a file (run_dir=None)."""
+
+    def __init__(self) -> None:
+        self._pairs: list[PreferencePair] = []
+        self._keys: set[str] = set()
+
+    def append(self, pairs: Sequence[PreferencePair]) -> int:
+        """Add the pairs whose key is new; returns how many were added."""
+        new = [p for p in pairs if p.key not in self._keys]
+        self._keys.update(p.key for p in new)
+        self._pairs.extend(new)
+        return len(new)
+
+    def pairs(self) -> list[PreferencePair]:
+        """The stored pairs, oldest first."""
+        return list(self._pairs)
+
+    def __len__(self) -> int:
+        return len(self._pairs)
+
+
+class _MemorySeen:
+    """:class:`SeenContexts` in memory."""
+
+    def __init__(self) -> None:
+        self._seen: set[str] = set()
+
+    def __contains__(self, context: object) -> bool:
+        return context in self._seen
+
+    def add(self, contexts: Iterable[str]) -> None:
+        self._seen.update(contexts)
+
+
+class _SeenFile:
+    """:class:`SeenContexts` in ``seen.jsonl``: one JSON string a line, appended and fsynced per batch."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._seen = self._load()
+
+    def __contains__(self, context: object) -> bool:
+        return context in self._seen
+
+    def _load(self) -> set[str]:
+        if not self.path.exists():
+            self.path.touch()
+            fsync_dir(self.path.parent)
             return set()
-        data = self.seen_path.read_bytes()
+        data = self.path.read_bytes()
         out: set[str] = set()
         lines = data.split(b"\n")
         torn = False
@@ -129,33 +189,158 @@ class RunDir:
             except (json.JSONDecodeError, UnicodeDecodeError):
                 if i == len(lines) - 1:  # a torn last line (kill during the write): it is redone
                     torn = True
-                    warnings.warn(f"{self.seen_path}: dropped a torn last line", RuntimeWarning, stacklevel=3)
-                    with open(self.seen_path, "r+b") as fh:
+                    warnings.warn(f"{self.path}: dropped a torn last line", TornLineWarning, stacklevel=5)
+                    with open(self.path, "r+b") as fh:
                         fh.truncate(len(data) - len(line))
                         fh.flush()
                         os.fsync(fh.fileno())
                 else:
-                    raise RunDirMismatchError("run_dir", f"{self.seen_path}: line {i + 1} is not valid JSON") from None
+                    raise RunDirMismatchError("run_dir", f"{self.path}: line {i + 1} is not valid JSON") from None
         if not torn and data and not data.endswith(b"\n") and lines[-1].strip():
-            with open(self.seen_path, "ab") as fh:  # a valid last line without its newline: complete it
+            with open(self.path, "ab") as fh:  # a valid last line without its newline: complete it
                 fh.write(b"\n")
                 fh.flush()
                 os.fsync(fh.fileno())
         return out
 
-    def add_seen(self, contexts: Iterable[str]) -> None:
-        """Durably record contexts whose pairs have been formed."""
-        new = [c for c in dict.fromkeys(contexts) if c not in self.seen]
+    def add(self, contexts: Iterable[str]) -> None:
+        new = [c for c in dict.fromkeys(contexts) if c not in self._seen]
         if not new:
             return
-        with open(self.seen_path, "a", encoding="utf-8") as fh:
+        with open(self.path, "a", encoding="utf-8") as fh:
             fh.write("".join(json.dumps(c, ensure_ascii=False) + "\n" for c in new))
             fh.flush()
             os.fsync(fh.fileno())
-        self.seen.update(new)
+        self._seen.update(new)
+
+
+def _store_file(module: str, modules: Sequence[str]) -> str:
+    """``pairs.jsonl`` for a single L2D (module ``""``), ``pairs-<module>.jsonl`` for a JointL2D."""
+    return "pairs.jsonl" if list(modules) == [""] else f"pairs-{module}.jsonl"
+
+
+# -- the interface ---------------------------------------------------------------------------
+class RunStorage(Protocol):
+    """What the loop and its learners keep of a run: :class:`RunDir` or :class:`MemoryRunDir`."""
+
+    @property
+    def path(self) -> Path | None:
+        """The directory, or ``None`` in memory."""
+        ...
+
+    def open_loop(
+        self,
+        modules: Mapping[str, LanguageToDistribution],
+        settings: dict[str, Any],
+        joint: NDArray[np.float64] | None = None,
+    ) -> None:
+        """Open ``loop.json``: check the :func:`fingerprint` of ``modules`` (and of explicit joint
+        trajectories) against the saved one (:class:`RunDirMismatchError` if they differ) and
+        record ``settings``; or start it."""
+        ...
+
+    @property
+    def episodes(self) -> int:
+        """Episodes ended, as recorded by :meth:`set_episodes` (0 before :meth:`open_loop`)."""
+        ...
+
+    def set_episodes(self, n: int) -> None:
+        """Record that ``n`` episodes have ended."""
+        ...
+
+    def pair_stores(self, modules: Sequence[str]) -> dict[str, PairStore]:
+        """``{module: store}``, one store per module (``""`` for a single L2D)."""
+        ...
+
+    def seen_contexts(self) -> SeenContexts:
+        """The contexts whose pairs have been formed."""
+        ...
+
+    def adapter_dir(self, round_index: int) -> Path | None:
+        """Where round ``round_index``'s adapter goes (``None`` in memory: it is not written)."""
+        ...
+
+    def rounds(self) -> list[dict[str, Any]]:
+        """Metadata of the finished DPO rounds, in order."""
+        ...
+
+    def add_round(self, meta: dict[str, Any]) -> None:
+        """Record a finished round (on disk its complete adapter directory is the record)."""
+        ...
+
+    def save_arrays(self, name: str, arrays: Mapping[str, NDArray[Any]]) -> None:
+        """Store named arrays as ``<name>`` (an ``.npz`` on disk, atomically replaced)."""
+        ...
+
+    def load_arrays(self, name: str) -> dict[str, NDArray[Any]] | None:
+        """The arrays stored as ``<name>``, or ``None`` if there are none."""
+        ...
+
+
+class RunDir:
+    """Durable storage of one closed-loop run (see the module docstring for the layout).
+
+    Args:
+        path: the directory (created if missing).
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self._path = Path(path)
+        self._path.mkdir(parents=True, exist_ok=True)
+        self.meta: dict[str, Any] = {}
+        self.adapters = self._path / "adapters"
+
+    @property
+    def path(self) -> Path:
+        """The run directory."""
+        return self._path
+
+    # -- loop.json ------------------------------------------------------------------------
+    def open_loop(
+        self,
+        modules: Mapping[str, LanguageToDistribution],
+        settings: dict[str, Any],
+        joint: NDArray[np.float64] | None = None,
+    ) -> None:
+        """Open ``loop.json`` (see :meth:`RunStorage.open_loop`)."""
+        now = fingerprint(modules, joint)
+        meta_path = self._path / _LOOP
+        if meta_path.exists():
+            meta = json.loads(meta_path.read_text(encoding="utf-8"))
+            _check_fingerprint(str(self._path), meta.get("fingerprint", {}), now)
+            self.meta = meta
+            self.meta["settings"] = settings
+        else:
+            self.meta = {"format": _FORMAT, "fingerprint": now, "settings": settings, "episodes": 0}
+            self.save()
+
+    def save(self) -> None:
+        """Rewrite ``loop.json`` atomically."""
+        atomic_write_text(self._path / _LOOP, json.dumps(self.meta, indent=1, default=float))
+
+    @property
+    def episodes(self) -> int:
+        """Episodes ended, from ``loop.json``."""
+        return int(self.meta.get("episodes", 0))
+
+    def set_episodes(self, n: int) -> None:
+        """Record ``n`` episodes ended in ``loop.json``."""
+        self.meta["episodes"] = int(n)
+        self.save()
+
+    # -- pairs and seen contexts ----------------------------------------------------------
+    def pair_stores(self, modules: Sequence[str]) -> dict[str, PairStore]:
+        """One :class:`~instructmpc.finetune.PreferenceStore` per module (``pairs.jsonl``, or
+        ``pairs-<module>.jsonl`` for a JointL2D's modules)."""
+        return {name: PreferenceStore(self._path / _store_file(name, modules)) for name in modules}
+
+    def seen_contexts(self) -> SeenContexts:
+        """``seen.jsonl`` (created if missing; a torn last line is dropped with a warning)."""
+        return _SeenFile(self._path / _SEEN)
 
     # -- adapters -------------------------------------------------------------------------
     def adapter_dir(self, round_index: int) -> Path:
+        """``adapters/round-NNNN``."""
         return self.adapters / f"round-{round_index:04d}"
 
     def rounds(self) -> list[dict[str, Any]]:
@@ -171,26 +356,80 @@ class RunDir:
                 out.append(json.loads(meta.read_text(encoding="utf-8")))
         return out
 
-    @property
-    def pairs(self) -> int:
-        return sum(len(s) for s in self.stores.values())
+    def add_round(self, meta: dict[str, Any]) -> None:
+        """Nothing to write: the round's complete adapter directory is its record."""
+
+    # -- arrays ---------------------------------------------------------------------------
+    def save_arrays(self, name: str, arrays: Mapping[str, NDArray[Any]]) -> None:
+        """Write ``<path>/<name>`` (an ``.npz``) atomically."""
+        atomic_savez(self._path / name, **arrays)
+
+    def load_arrays(self, name: str) -> dict[str, NDArray[Any]] | None:
+        """Read ``<path>/<name>``, or ``None`` if it does not exist."""
+        f = self._path / name
+        if not f.exists():
+            return None
+        with np.load(f, allow_pickle=False) as z:
+            return {key: z[key] for key in z.files}
 
 
-class _MemoryStore:
-    """The :class:`~instructmpc.finetune.PreferenceStore` interface without a file (run_dir=None)."""
+class MemoryRunDir:
+    """:class:`RunDir`'s interface in memory (``run_dir=None``): nothing survives the process."""
 
     def __init__(self) -> None:
-        self._pairs: list[PreferencePair] = []
-        self._keys: set[str] = set()
+        self.meta: dict[str, Any] = {}
+        self._rounds: list[dict[str, Any]] = []
+        self._arrays: dict[str, dict[str, NDArray[Any]]] = {}
 
-    def append(self, pairs: Sequence[PreferencePair]) -> int:
-        new = [p for p in pairs if p.key not in self._keys]
-        self._keys.update(p.key for p in new)
-        self._pairs.extend(new)
-        return len(new)
+    @property
+    def path(self) -> None:
+        """``None``: there is no directory."""
+        return None
 
-    def pairs(self) -> list[PreferencePair]:
-        return list(self._pairs)
+    def open_loop(
+        self,
+        modules: Mapping[str, LanguageToDistribution],
+        settings: dict[str, Any],
+        joint: NDArray[np.float64] | None = None,
+    ) -> None:
+        """Start the run's metadata: there is nothing to resume, so no fingerprint is taken (it
+        would ask a served model for its id)."""
+        self.meta = {"format": _FORMAT, "settings": settings, "episodes": 0}
 
-    def __len__(self) -> int:
-        return len(self._pairs)
+    @property
+    def episodes(self) -> int:
+        """Episodes ended, as recorded by :meth:`set_episodes`."""
+        return int(self.meta.get("episodes", 0))
+
+    def set_episodes(self, n: int) -> None:
+        """Record that ``n`` episodes have ended."""
+        self.meta["episodes"] = int(n)
+
+    def pair_stores(self, modules: Sequence[str]) -> dict[str, PairStore]:
+        """One :class:`MemoryPairStore` per module."""
+        return {name: MemoryPairStore() for name in modules}
+
+    def seen_contexts(self) -> SeenContexts:
+        """An empty set of seen contexts."""
+        return _MemorySeen()
+
+    def adapter_dir(self, round_index: int) -> None:
+        """``None``: adapters are not written (the round trains the live model in place)."""
+        return None
+
+    def rounds(self) -> list[dict[str, Any]]:
+        """Metadata of the rounds recorded by :meth:`add_round`, in order."""
+        return list(self._rounds)
+
+    def add_round(self, meta: dict[str, Any]) -> None:
+        """Record a finished round's metadata."""
+        self._rounds.append(meta)
+
+    def save_arrays(self, name: str, arrays: Mapping[str, NDArray[Any]]) -> None:
+        """Keep copies of the arrays under ``name``."""
+        self._arrays[name] = {key: np.array(v) for key, v in arrays.items()}
+
+    def load_arrays(self, name: str) -> dict[str, NDArray[Any]] | None:
+        """Copies of the arrays kept under ``name``, or ``None``."""
+        got = self._arrays.get(name)
+        return None if got is None else {key: np.array(v) for key, v in got.items()}

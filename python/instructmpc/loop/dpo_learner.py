@@ -1,0 +1,354 @@
+"""The DPO learner: preference pairs from revealed windows, DPO rounds on the language model.
+
+For each revealed window whose step's context is new (this implementation's rule: a context
+gives pairs once, the paper has no such rule), the distance rule ranks the step's scenarios and
+the pairs go durably to the store; the context is then recorded as seen. Every ``threshold`` new
+pairs a round fine-tunes the model (:mod:`.training`: inline, or in a background worker while
+control goes on with the previous adapter); its adapter is installed where scoring happens
+(:func:`~instructmpc.l2d.adapters.install_adapter`: the local model, or the server).
+
+A round that fails does not stop control: a :class:`TrainingFailedWarning`, the pairs stay,
+the next attempt comes after ``threshold`` more pairs. A round killed with the process leaves
+no complete adapter directory, so it is not counted: after a restart it is redone as soon as the
+next new pairs arrive (the round is due again then, not at the first observation).
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..errors import InvalidArgumentError, TrainingFailedWarning, check_int
+from ..finetune.dpo import DpoSettings
+from ..finetune.pairs import PreferencePair, preference_pairs
+from ..l2d.backend import ScoringBackend
+from ..l2d.core import LanguageToDistribution
+from ..l2d.joint import JointL2D
+from .forecast import Forecast
+from .rundir import MemoryRunDir, PairStore, RunStorage, SeenContexts
+from .steps import RevealedWindow, StepRecord
+from .training import BackgroundTrainer, RoundResult, run_round
+
+__all__ = ["DpoLearner", "DpoLearnerSettings", "PairRule", "Training"]
+
+PairRule = Literal["hardest", "best_vs_rest", "all"]
+Training = Literal["inline", "background"]
+
+
+@dataclass(frozen=True)
+class DpoLearnerSettings:
+    """When the DPO learner forms pairs and runs rounds (the arguments of
+    :class:`~instructmpc.InstructMPC` of the same names; validated here).
+
+    Attributes:
+        threshold: new pairs per round (>= 1).
+        rounds: at most this many rounds (>= 0; ``None``: no limit).
+        dpo: one round's LoRA / DPO settings.
+        training: ``"inline"`` or ``"background"``.
+        pair_rule: ``"hardest"``, ``"best_vs_rest"`` or ``"all"``.
+        pairs_per_step: cap on pairs per revealed step (>= 1; ``None``: no cap).
+        balance: class-balance a round's pairs over the chosen scenario.
+        replay: a round trains on the ``replay`` most recent pairs (>= 1; ``None``: all).
+    """
+
+    threshold: int = 240
+    rounds: int | None = None
+    dpo: DpoSettings = field(default_factory=DpoSettings)
+    training: Training = "inline"
+    pair_rule: PairRule = "hardest"
+    pairs_per_step: int | None = 2
+    balance: bool = False
+    replay: int | None = None
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__  # frozen: the checked values replace the given ones
+        set_(self, "threshold", check_int("threshold", self.threshold, minimum=1))
+        set_(self, "rounds", check_int("rounds", self.rounds, minimum=0, allow_none=True))
+        set_(self, "pairs_per_step", check_int("pairs_per_step", self.pairs_per_step, allow_none=True))
+        set_(self, "replay", check_int("replay", self.replay, allow_none=True))
+        if self.training not in ("inline", "background"):
+            raise InvalidArgumentError("training", f"must be 'inline' or 'background', got {self.training!r}")
+        if self.pair_rule not in ("hardest", "best_vs_rest", "all"):
+            raise InvalidArgumentError(
+                "pair_rule", f"must be 'hardest', 'best_vs_rest' or 'all', got {self.pair_rule!r}"
+            )
+        if not isinstance(self.dpo, DpoSettings):
+            raise InvalidArgumentError("dpo", f"expected a DpoSettings, got {type(self.dpo).__name__}")
+        set_(self, "balance", bool(self.balance))
+
+    def as_json(self) -> dict[str, Any]:
+        """The settings as ``loop.json`` records them."""
+        return {
+            "threshold": self.threshold, "rounds": self.rounds, "training": self.training,
+            "pair_rule": self.pair_rule, "pairs_per_step": self.pairs_per_step, "balance": self.balance,
+            "replay": self.replay,
+            "dpo": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self.dpo).items()},
+        }  # fmt: skip
+
+
+class DpoLearner:
+    """Pairs and DPO rounds for the modules of one L2D (module docstring).
+
+    Args:
+        modules: ``{module: LanguageToDistribution}`` (``{"": l2d}`` for a single L2D); they share
+            one backend.
+        joint: the JointL2D the modules form, or ``None``.
+        settings: :class:`DpoLearnerSettings`.
+        learning: ``False``: no pairs, no rounds (the run's newest adapter is still loaded).
+        train_backend: for modules scoring with a served model, the local backend of the same
+            model the rounds train (see :class:`~instructmpc.InstructMPC`).
+    """
+
+    def __init__(
+        self,
+        modules: Mapping[str, LanguageToDistribution],
+        joint: JointL2D | None,
+        settings: DpoLearnerSettings,
+        *,
+        learning: bool,
+        train_backend: ScoringBackend | None,
+    ) -> None:
+        self.modules = dict(modules)
+        self.joint = joint
+        self.settings = settings
+        self.learning = learning
+        self.train_backend = train_backend
+        self._served = _scores_on_server(next(iter(self.modules.values())).backend)
+        if self._served and learning and train_backend is None:
+            warnings.warn(
+                "the L2D scores with a served model and no train_backend was given: no DPO rounds "
+                "(pass train_backend=HFCausalLMBackend(<the same model>) to fine-tune)",
+                TrainingFailedWarning,
+                stacklevel=3,
+            )
+        self._run: RunStorage = MemoryRunDir()  # until resume(): an empty run in memory
+        self._stores: dict[str, PairStore] = {}
+        self._seen: SeenContexts = self._run.seen_contexts()
+        self._trainer = BackgroundTrainer()
+        self._failed_at: int | None = None  # pairs count when the last round failed
+        self.stats = {"pairs_added": 0, "adapter_swaps": 0}
+
+    # -- what the loop reports ------------------------------------------------------------
+    @property
+    def pairs(self) -> int:
+        """Preference pairs in the store (all modules)."""
+        return sum(len(s) for s in self._stores.values())
+
+    @property
+    def rounds(self) -> list[dict[str, Any]]:
+        """Metadata of the finished rounds."""
+        return self._run.rounds()
+
+    @property
+    def busy(self) -> bool:
+        """Whether a background round is running."""
+        return self._trainer.busy
+
+    def stored_pairs(self) -> dict[str, list[PreferencePair]]:
+        """``{module: pairs}``, oldest first."""
+        return {name: s.pairs() for name, s in self._stores.items()}
+
+    # -- the Learner protocol -------------------------------------------------------------
+    def resume(self, run: RunStorage) -> int:
+        """Open ``loop.json``, the stores and the seen contexts in ``run`` and load the newest
+        complete adapter; returns the episodes ended. Background rounds need ``run`` on disk (the
+        adapter is handed over there; :class:`~instructmpc.InstructMPC` checks it)."""
+        explicit = None if self.joint is None else self.joint.explicit
+        run.open_loop(self.modules, self.settings.as_json(), explicit)
+        self._run = run
+        self._stores = run.pair_stores(list(self.modules))
+        self._seen = run.seen_contexts()
+        self._restore_adapter()
+        return run.episodes
+
+    def before_act(self) -> None:
+        """Install a background round's adapter if it has finished (and start the next if due)."""
+        self._poll_background()
+
+    def forecast(self, step: StepRecord, forecast: Forecast) -> Forecast:
+        """Unchanged: DPO changes the model, not the forecast."""
+        return forecast
+
+    def observe(self, w: NDArray[np.float64], revealed: Sequence[RevealedWindow], episode: int) -> int:
+        """Pairs from the completed windows; a round if due. Returns the pairs added."""
+        return self._add_pairs(revealed, episode) if self.learning else 0
+
+    def end_episode(self, revealed: Sequence[RevealedWindow], episode: int) -> int:
+        """Pairs from the episode's last, shorter windows; records ``episode + 1`` episodes."""
+        added = self._add_pairs(revealed, episode) if self.learning else 0
+        self._run.set_episodes(episode + 1)
+        return added
+
+    def close(self, wait: bool) -> None:
+        """With ``wait``: wait for a background round and install its adapter (no new round)."""
+        if wait:
+            self._trainer.join()
+            self._poll_background(start_next=False)
+
+    # -- pairs ----------------------------------------------------------------------------
+    def _add_pairs(self, revealed: Sequence[RevealedWindow], episode: int) -> int:
+        new: dict[str, list[PreferencePair]] = {name: [] for name in self.modules}
+        new_seen: list[str] = []
+        for r in revealed:
+            context = r.step.context
+            if context in self._seen or context in new_seen:
+                continue
+            new_seen.append(context)
+            for name, pairs in self._pairs_for(r, episode).items():
+                new[name] += pairs
+        added = 0
+        for name, pairs in new.items():
+            if pairs:
+                added += self._stores[name].append(pairs)
+        if new_seen:  # after the pairs: a crash in between forms them again (the store de-duplicates)
+            self._seen.add(new_seen)
+        self.stats["pairs_added"] += added
+        if added:
+            self._maybe_train()
+        return added
+
+    def _pairs_for(self, r: RevealedWindow, episode: int) -> dict[str, list[PreferencePair]]:
+        step, window, comps = r.step, r.window, r.components
+        s = self.settings
+        kw: dict[str, Any] = {"strategy": s.pair_rule, "max_pairs": s.pairs_per_step, "episode": episode, "t": step.t}
+        if self.joint is None:
+            m = self.modules[""]
+            return {
+                "": preference_pairs(
+                    step.context, window, m.names, step.trajectories[""], probabilities=step.probabilities[""], **kw
+                )
+            }
+        out: dict[str, list[PreferencePair]] = {}
+        h = len(window)
+        shape = self.joint.shape
+        d = np.sqrt(np.einsum("skn->s", (step.joint[:, :h] - window[None]) ** 2))
+        best = np.unravel_index(int(np.argmin(d)), shape)
+        for i, (name, m) in enumerate(self.modules.items()):
+            if all(name in c for c in comps):
+                win = np.stack([c[name] for c in comps])
+                traj = step.trajectories[name]
+            else:  # the module's alternatives, the other modules held at their best scenario
+                win = window
+                idx = [slice(None) if jj == i else int(b) for jj, b in enumerate(best)]
+                traj = step.joint.reshape(*shape, *step.joint.shape[1:])[tuple(idx)]
+            out[name] = preference_pairs(step.context, win, m.names, traj, probabilities=step.probabilities[name], **kw)
+        return out
+
+    # -- rounds ---------------------------------------------------------------------------
+    def _training_modules(self) -> dict[str, LanguageToDistribution]:
+        """The modules DPO trains: the live ones, or views on ``train_backend`` (served L2D)."""
+        if not self._served:
+            return self.modules
+        return {name: m.with_backend(self.train_backend) for name, m in self.modules.items()}
+
+    def _install_adapter(self, path: Path) -> None:
+        """Put a finished round's adapter where scoring happens (the live model, or the server)."""
+        from ..l2d.adapters import install_adapter
+
+        l2ds: list[LanguageToDistribution | JointL2D] = [
+            *self.modules.values(),
+            *([] if self.joint is None else [self.joint]),
+        ]
+        if install_adapter(l2ds, path, train_backend=self.train_backend if self._served else None) == "local":
+            self._served = False
+
+    def _due(self) -> bool:
+        s = self.settings
+        if not self.learning or self._trainer.busy or (self._served and self.train_backend is None):
+            return False
+        done = len(self.rounds)
+        if s.rounds is not None and done >= s.rounds:
+            return False
+        if self._failed_at is not None and self.pairs < self._failed_at + s.threshold:
+            return False
+        return self.pairs >= s.threshold * (done + 1)
+
+    def _maybe_train(self) -> None:
+        if not self._due():
+            return
+        s = self.settings
+        r = len(self.rounds) + 1
+        kw: dict[str, Any] = {
+            "round_index": r, "replay": s.replay, "balance": s.balance, "pairs_total": self.pairs,
+            "adapter_dir": self._run.adapter_dir(r),
+        }  # fmt: skip
+        if s.training == "background":
+            self._trainer.start(self._training_modules(), self._stores, s.dpo, **kw)
+            return
+        try:
+            res = run_round(self._training_modules(), self._stores, s.dpo, **kw)
+        except (KeyboardInterrupt, SystemExit, MemoryError):
+            raise
+        except InvalidArgumentError:
+            raise
+        except Exception as exc:  # a failed round must not stop control; the pairs stay stored
+            self._round_failed(exc)
+            return
+        self._round_done(res, swap=self._served)
+
+    def _round_failed(self, exc: BaseException) -> None:
+        self._failed_at = self.pairs
+        warnings.warn(
+            f"DPO round {len(self.rounds) + 1} failed ({type(exc).__name__}: {exc}); control goes on with the "
+            f"previous adapter, the {self.pairs} pairs are kept, the next attempt after "
+            f"{self.settings.threshold} more pairs",
+            TrainingFailedWarning,
+            stacklevel=3,
+        )
+
+    def _round_done(self, res: RoundResult, *, swap: bool) -> None:
+        self._run.add_round(
+            {"round": res.round_index, "pairs_in_store": self.pairs, "seconds": res.seconds, "metrics": res.metrics}
+        )
+        if swap and res.adapter is not None:
+            self._install_adapter(res.adapter)
+            self.stats["adapter_swaps"] += 1
+        for m in self.modules.values():
+            m.clear_cache()
+        self._failed_at = None
+
+    def _poll_background(self, start_next: bool = True) -> None:
+        res, err = self._trainer.poll()
+        if err is not None:
+            self._round_failed(err)
+        elif res is not None:
+            self._round_done(res, swap=True)
+            if start_next:  # pairs that arrived during the round may already make the next one due
+                self._maybe_train()
+
+    def _restore_adapter(self) -> None:
+        """On reopening a run directory: load the newest complete adapter."""
+        rounds = self._run.rounds()
+        if not rounds:
+            return
+        if self._served and self.train_backend is None:
+            warnings.warn(
+                f"{self._run.path} holds {len(rounds)} DPO round(s) but the served L2D has no train_backend: "
+                "scoring with the server's model as it is",
+                TrainingFailedWarning,
+                stacklevel=4,
+            )
+            return
+        adapter = self._run.adapter_dir(len(rounds))
+        if adapter is None:  # in memory: no adapter directories (the rounds tuned the live model)
+            return
+        self._install_adapter(adapter)
+        for m in self.modules.values():
+            m.clear_cache()
+
+
+def _scores_on_server(backend: object) -> bool:
+    """Whether ``backend`` scores on an inference server (no model in this process).
+
+    The one place the loop asks this; it is to become a capability the backend reports
+    (:mod:`instructmpc.l2d.backend`), and this lazy check of the served backend's class goes.
+    """
+    from ..l2d.served import ServedBackend
+
+    return isinstance(backend, ServedBackend)
