@@ -103,6 +103,10 @@ class DpoLearner:
         learning: ``False``: no pairs, no rounds (the run's newest adapter is still loaded).
         train_backend: for modules scoring with a served model, the local backend of the same
             model the rounds train (see :class:`~instructmpc.InstructMPC`).
+
+    Attributes:
+        stats: ``pairs_added`` (since construction) and ``adapter_swaps`` (adapters installed
+            after a round).
     """
 
     def __init__(
@@ -128,7 +132,7 @@ class DpoLearner:
                 stacklevel=3,
             )
         self._run: RunStorage = MemoryRunDir()  # until resume(): an empty run in memory
-        self._stores: dict[str, PairStore] = {}
+        self._stores: dict[str, PairStore] = self._run.pair_stores(list(self.modules))
         self._seen: SeenContexts = self._run.seen_contexts()
         self._trainer = BackgroundTrainer()
         self._failed_at: int | None = None  # pairs count when the last round failed

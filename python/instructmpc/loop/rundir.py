@@ -189,7 +189,7 @@ class _SeenFile:
             except (json.JSONDecodeError, UnicodeDecodeError):
                 if i == len(lines) - 1:  # a torn last line (kill during the write): it is redone
                     torn = True
-                    warnings.warn(f"{self.path}: dropped a torn last line", TornLineWarning, stacklevel=5)
+                    warnings.warn(f"{self.path}: dropped a torn last line", TornLineWarning, stacklevel=6)
                     with open(self.path, "r+b") as fh:
                         fh.truncate(len(data) - len(line))
                         fh.flush()
