@@ -147,8 +147,12 @@ class InstructMPC:
             )
             learner = self._dpo
         self._learners: tuple[Learner, ...] = (learner,)
-        resumed = [e for e in (lr.resume(self._run) for lr in self._learners) if e is not None]
-        self._episodes = resumed[0] if resumed else 0
+        self._episodes = 0  # the first learner that counts episodes says how many have ended
+        counted = False
+        for lr in self._learners:
+            ended = lr.resume(self._run)
+            if ended is not None and not counted:
+                self._episodes, counted = ended, True
         self._t = 0
         self._steps = 0
         self._windows = OpenWindows(self.k)
