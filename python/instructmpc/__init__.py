@@ -35,14 +35,15 @@ from .errors import (
 if TYPE_CHECKING:
     from .finetune.dpo import DpoSettings
     from .l2d import LanguageToDistribution, ScenarioLibrary
-    from .loop import AffineHead, Forecast, InstructMPC, JointL2D, OgdSettings
+    from .l2d.joint import JointL2D
+    from .loop import AffineHead, Forecast, InstructMPC, OgdSettings
 
 # Names resolved on first use (they pull in the language-model stack lazily).
 _LAZY = {
     "LanguageToDistribution": "instructmpc.l2d",
     "ScenarioLibrary": "instructmpc.l2d",
     "InstructMPC": "instructmpc.loop",
-    "JointL2D": "instructmpc.loop",
+    "JointL2D": "instructmpc.l2d.joint",
     "AffineHead": "instructmpc.loop",
     "OgdSettings": "instructmpc.loop",
     "Forecast": "instructmpc.loop",

@@ -19,15 +19,15 @@ import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 from numpy.typing import NDArray
 
-from ..errors import InvalidArgumentError, TrainingFailedWarning, check_int
+from ..errors import InvalidArgumentError, LoopStateError, TrainingFailedWarning, check_int
 from ..finetune.dpo import DpoSettings
 from ..finetune.pairs import PreferencePair, preference_pairs
-from ..l2d.backend import ScoringBackend
+from ..l2d.backend import TrainableBackend, is_served
 from ..l2d.core import LanguageToDistribution
 from ..l2d.joint import JointL2D
 from .forecast import Forecast
@@ -116,14 +116,14 @@ class DpoLearner:
         settings: DpoLearnerSettings,
         *,
         learning: bool,
-        train_backend: ScoringBackend | None,
+        train_backend: TrainableBackend | None,
     ) -> None:
         self.modules = dict(modules)
         self.joint = joint
         self.settings = settings
         self.learning = learning
         self.train_backend = train_backend
-        self._served = _scores_on_server(next(iter(self.modules.values())).backend)
+        self._served = is_served(next(iter(self.modules.values())).backend)
         if self._served and learning and train_backend is None:
             warnings.warn(
                 "the L2D scores with a served model and no train_backend was given: no DPO rounds "
@@ -249,7 +249,10 @@ class DpoLearner:
         """The modules DPO trains: the live ones, or views on ``train_backend`` (served L2D)."""
         if not self._served:
             return self.modules
-        return {name: m.with_backend(self.train_backend) for name, m in self.modules.items()}
+        if self.train_backend is None:  # _due() starts no round without one
+            raise LoopStateError("train_backend", "a served L2D's round needs the local copy to train")
+        local = cast(ScoringBackend, self.train_backend)  # a trainable backend scores too
+        return {name: m.with_backend(local) for name, m in self.modules.items()}
 
     def _install_adapter(self, path: Path) -> None:
         """Put a finished round's adapter where scoring happens (the live model, or the server)."""
@@ -345,14 +348,3 @@ class DpoLearner:
         self._install_adapter(adapter)
         for m in self.modules.values():
             m.clear_cache()
-
-
-def _scores_on_server(backend: object) -> bool:
-    """Whether ``backend`` scores on an inference server (no model in this process).
-
-    The one place the loop asks this; it is to become a capability the backend reports
-    (:mod:`instructmpc.l2d.backend`), and this lazy check of the served backend's class goes.
-    """
-    from ..l2d.served import ServedBackend
-
-    return isinstance(backend, ServedBackend)

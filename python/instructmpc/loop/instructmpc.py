@@ -23,7 +23,7 @@ from .._core import LqMpc
 from ..errors import InvalidArgumentError, LoopInputError, LoopStateError, check_int
 from ..finetune.dpo import DpoSettings
 from ..finetune.pairs import PreferencePair
-from ..l2d.backend import ScoringBackend
+from ..l2d.backend import ScoringBackend, require_trainable
 from .dpo_learner import DpoLearner, DpoLearnerSettings, PairRule, Training
 from .forecast import Forecast
 from .forecasters import HeadForecaster, L2DLike, make_forecaster
@@ -129,8 +129,7 @@ class InstructMPC:
             raise InvalidArgumentError(
                 "training", "background rounds need a run_dir (the adapter is handed over on disk)"
             )
-        if train_backend is not None and not hasattr(train_backend, "model"):
-            raise InvalidArgumentError("train_backend", "must be a local backend with a model (e.g. HFCausalLMBackend)")
+        trainable = None if train_backend is None else require_trainable(train_backend, "train_backend")
         self.learning = bool(learning)
         self._run: RunStorage = MemoryRunDir() if run_dir is None else RunDir(run_dir)
         # the learner of this kind of l2d (a trust gate on the forecast would be added after it)
@@ -143,7 +142,7 @@ class InstructMPC:
                 self._forecaster.joint,
                 settings,
                 learning=self.learning,
-                train_backend=train_backend,
+                train_backend=trainable,
             )
             learner = self._dpo
         self._learners: tuple[Learner, ...] = (learner,)
