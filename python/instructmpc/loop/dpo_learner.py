@@ -27,7 +27,7 @@ from numpy.typing import NDArray
 from ..errors import InvalidArgumentError, LoopStateError, TrainingFailedWarning, check_int
 from ..finetune.dpo import DpoSettings
 from ..finetune.pairs import PreferencePair, preference_pairs
-from ..l2d.backend import TrainableBackend, is_served
+from ..l2d.backend import ScoringBackend, TrainableBackend, is_served
 from ..l2d.core import LanguageToDistribution
 from ..l2d.joint import JointL2D
 from .forecast import Forecast
