@@ -12,6 +12,7 @@ import pytest
 from instructmpc.cli import _input_error
 from instructmpc.errors import SolverError
 from instructmpc.l2d.errors import InvalidArgumentError, ModelLoadError, ScenarioError
+from tests.helpers.deps import require
 
 
 def _run(args: list[str], cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess[str]:
@@ -55,7 +56,7 @@ def test_costs_bad_option_is_one_line(tmp_path: Path, option: str, value: str) -
 
 
 def test_experiment_config_error_and_missing_model_path(tmp_path: Path) -> None:
-    pytest.importorskip("torch")
+    require("torch")
     proc = _run(["robot", "--episodes", "-1", "--out", str(tmp_path / "out")], tmp_path)
     assert "-1" in _assert_one_line_error(proc, "robot", "--episodes")
     missing = tmp_path / "no-such-model"

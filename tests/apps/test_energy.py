@@ -11,6 +11,7 @@ import pytest
 
 from instructmpc.envs.energy import EVENTS, RintBattery, RintParams, Tariff, event_profile, sample_load
 from instructmpc.errors import InvalidParameterError
+from tests.helpers.deps import require
 
 
 def _random_steps(rng: np.random.Generator, n: int):
@@ -107,8 +108,8 @@ def test_load_model() -> None:
 # --------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def exp():
-    pytest.importorskip("pvlib")
-    pytest.importorskip("pvanalytics")
+    require("pvlib")
+    require("pvanalytics")
     from instructmpc.experiments.energy import EnergyConfig, Experiment, build_data
 
     cfg = EnergyConfig(days=30, seed=0)
@@ -237,7 +238,7 @@ def test_no_lm_ordering_and_no_fallbacks(exp) -> None:
 # CLI: outputs, overwrite, stale files
 # --------------------------------------------------------------------------------------------
 def test_cli_no_lm_refuses_overwrite_and_leaves_no_stale_files(tmp_path) -> None:
-    pytest.importorskip("pvlib")
+    require("pvlib")
     import csv
 
     from instructmpc.cli import main
@@ -271,11 +272,12 @@ def test_cli_no_lm_refuses_overwrite_and_leaves_no_stale_files(tmp_path) -> None
 # Language-model rows on the closed loop (the real bundled model, tiny runs)
 # --------------------------------------------------------------------------------------------
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
+@pytest.mark.model
 def test_learning_loop_pairs_do_not_depend_on_the_controller() -> None:
     """Why one learning loop serves both instructmpc rows: a CE learning loop and a scenario
     learning loop form exactly the same pairs (the pairs depend on context, probabilities and
     the revealed PV/load, not on the battery's actions)."""
-    pytest.importorskip("pvlib")
+    require("pvlib")
     from instructmpc.experiments.energy import EnergyConfig, Experiment, build_data
 
     cfg = EnergyConfig(days=4, seed=2, dpo_threshold=10_000)
@@ -298,10 +300,12 @@ def test_learning_loop_pairs_do_not_depend_on_the_controller() -> None:
 
 
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
+@pytest.mark.model
+@pytest.mark.slow
 def test_cli_tiny_lm_run_is_killed_and_resumed(tmp_path) -> None:
     """A real child process runs the LM experiment and is SIGKILLed once the closed-loop pass
     has finished some days; --resume keeps those days verbatim and completes the run."""
-    pytest.importorskip("pvlib")
+    require("pvlib")
     import csv
     import json
     import os

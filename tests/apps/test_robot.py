@@ -52,13 +52,14 @@ def test_contexts_announce_gusts_and_hold_calm_reports() -> None:
 
 @pytest.fixture(scope="module")
 def experiment(tmp_path_factory):  # type: ignore[no-untyped-def]
-    pytest.importorskip("torch")
+    """The quick experiment; it loads its own model (``l2d``, ``loop``) when a test asks for it."""
     from instructmpc.experiments.robot import RobotExperiment, RobotExperimentConfig
 
     cfg = RobotExperimentConfig.quick()
     return RobotExperiment(cfg, tmp_path_factory.mktemp("robot-loop"), progress=False, log=lambda m: None)
 
 
+@pytest.mark.model
 def test_closed_loop_without_learning_equals_a_rollout_with_the_same_predictions(experiment) -> None:  # type: ignore[no-untyped-def]
     """The step-by-step loop (act, step the plant) against the Rust rollout with ŵ = p @ W (joint)."""
     import instructmpc as im
@@ -129,6 +130,7 @@ def test_factored_scenarios_are_the_mean_windows_of_their_labels() -> None:
     assert north_next[1, 3] < -5 and abs(north_next[0, 3]) < 1 and north_now[0, 3] < -5
 
 
+@pytest.mark.model
 def test_contextual_calibration_divides_by_the_content_free_probabilities(experiment) -> None:  # type: ignore[no-untyped-def]
     from instructmpc.l2d import LanguageToDistribution
 
@@ -167,8 +169,9 @@ def test_balanced_pair_selection_gives_every_chosen_class_an_equal_share() -> No
     assert {p.context for p in recent} == {p.context for p in pairs[-18:]}
 
 
+@pytest.mark.model
+@pytest.mark.slow
 def test_crash_and_resume_keep_every_pair_and_adapter(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    pytest.importorskip("torch")
     from instructmpc.experiments.robot import METHODS, CrashForTest, RobotExperiment, RobotExperimentConfig
     from instructmpc.finetune import PreferenceStore
 
@@ -224,9 +227,10 @@ def test_cli_registers_robot_command() -> None:
     assert args.quick and args.resume and args.out == "x" and callable(args.func)
 
 
+@pytest.mark.model
+@pytest.mark.slow
 def test_sigkill_mid_run_then_resume_loses_no_pair(tmp_path) -> None:  # type: ignore[no-untyped-def]
     """A real kill (SIGKILL of the CLI process) while pairs are being written, then --resume."""
-    pytest.importorskip("torch")
     import os
     import signal
     import subprocess
@@ -267,6 +271,7 @@ def test_sigkill_mid_run_then_resume_loses_no_pair(tmp_path) -> None:  # type: i
     assert (out / "summary.csv").read_text().startswith("method,episodes,mean_cost,std_cost\n")
 
 
+@pytest.mark.model
 def test_live_mode_turns_typed_lines_into_contexts(experiment, capsys) -> None:  # type: ignore[no-untyped-def]
     """`--live`: each line read from the stream becomes the context from the next step on, the
     predictions follow it, and the episode's pairs go into the store."""

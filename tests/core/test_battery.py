@@ -10,44 +10,7 @@ import pytest
 
 import instructmpc as im
 from instructmpc.errors import InvalidHorizonError, InvalidParameterError, NonFiniteError, ShapeError
-
-cp = pytest.importorskip("cvxpy")
-
-CAP, PMAX, DT, ETA, LAM, RHO = 20.0, 5.0, 1.0, 0.92, 0.05, 1e-3
-
-
-def cvxpy_reference(
-    h: int,
-    soc: float,
-    w: np.ndarray,
-    prices: np.ndarray,
-    *,
-    cap: float = CAP,
-    pmax: float = PMAX,
-    dt: float = DT,
-    eta: float = ETA,
-    lam: float = LAM,
-    rho: float = RHO,
-) -> tuple[float, np.ndarray]:
-    """The QP of docs/energy.md written from the text, not from the Rust code: (optimal objective, u)."""
-    kappa = pmax * dt / cap
-    u, g, e, x = cp.Variable(h), cp.Variable(h), cp.Variable(h), cp.Variable(h + 1)
-    cons = [
-        x[0] == soc,
-        x[1:] == x[:-1] + kappa * eta * u + w + g - e,
-        u >= 0,
-        u <= 1,
-        g >= 0,
-        g <= np.maximum(0.0, -w),
-        e >= 0,
-        x[1:] >= 0,
-        x[1:] <= 1,
-    ]
-    obj = cp.sum(cp.multiply(prices, pmax * dt * u + cap * g)) + lam * cp.sum(e) + rho * cp.sum_squares(u)
-    prob = cp.Problem(cp.Minimize(obj), cons)
-    prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
-    assert prob.status == "optimal"
-    return float(prob.value), np.asarray(u.value)
+from tests.helpers.battery import CAP, DT, ETA, LAM, PMAX, RHO, cvxpy_battery_qp
 
 
 def _instance(rng: np.random.Generator, h: int) -> tuple[float, np.ndarray, np.ndarray]:
@@ -75,7 +38,7 @@ def test_optimum_matches_cvxpy_on_random_instances() -> None:
         )
         plan = mpc.solve(soc, w, prices)
         assert plan.status == "solved", plan
-        ref, u_ref = cvxpy_reference(h, soc, w, prices)
+        ref, (u_ref,) = cvxpy_battery_qp(soc, w, prices)
         # 1e-6 relative; an absolute floor of 1e-9 (currency) for optima at 0 (all demand met by PV).
         assert math.isclose(plan.cost, ref, rel_tol=1e-6, abs_tol=1e-9), (trial, plan.cost, ref)
         worst = max(worst, abs(plan.cost - ref) / max(abs(ref), 1e-300)) if abs(ref) > 1e-6 else worst

@@ -11,10 +11,7 @@ import pytest
 
 import instructmpc as im
 from instructmpc.errors import InvalidParameterError, NonFiniteError, ShapeError
-
-cp = pytest.importorskip("cvxpy")
-
-CAP, PMAX, DT, ETA, LAM, RHO = 20.0, 5.0, 1.0, 0.92, 0.05, 1e-3
+from tests.helpers.battery import CAP, DT, ETA, LAM, PMAX, RHO, cvxpy_battery_qp
 
 
 def _mpc(h: int, **kw: object) -> im.BatteryMpc:
@@ -28,38 +25,6 @@ def _mpc(h: int, **kw: object) -> im.BatteryMpc:
         regularization=RHO,
         **kw,
     )
-
-
-def cvxpy_two_stage(soc: float, w: np.ndarray, p: np.ndarray, prices: np.ndarray) -> tuple[float, float]:
-    """Expected-cost two-stage problem from its statement: every scenario s has its own u^s, g^s,
-    e^s, x^s with the single-scenario dynamics and bounds; u^s_0 == u^0_0 for all s; minimise
-    Σ_s p_s J_s with p normalised. Returns (optimal expected objective, u_0)."""
-    S, h = w.shape
-    p = p / p.sum()
-    kappa = PMAX * DT / CAP
-    cons, obj = [], 0
-    us = []
-    for s in range(S):
-        u, g, e, x = cp.Variable(h), cp.Variable(h), cp.Variable(h), cp.Variable(h + 1)
-        us.append(u)
-        cons += [
-            x[0] == soc,
-            x[1:] == x[:-1] + kappa * ETA * u + w[s] + g - e,
-            u >= 0,
-            u <= 1,
-            g >= 0,
-            g <= np.maximum(0.0, -w[s]),
-            e >= 0,
-            x[1:] >= 0,
-            x[1:] <= 1,
-        ]
-        J = cp.sum(cp.multiply(prices, PMAX * DT * u + CAP * g)) + LAM * cp.sum(e) + RHO * cp.sum_squares(u)
-        obj = obj + p[s] * J
-    cons += [us[s][0] == us[0][0] for s in range(1, S)]
-    prob = cp.Problem(cp.Minimize(obj), cons)
-    prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
-    assert prob.status == "optimal", prob.status
-    return float(prob.value), float(us[0].value[0])
 
 
 def _case(rng: np.random.Generator, S: int, h: int) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
@@ -102,7 +67,8 @@ def test_expected_cost_matches_cvxpy(S: int, h: int, seed: int) -> None:
         soc, w, p, prices = _case(rng, S, h)
         plan = mpc.solve_scenarios(soc, w, p, prices)
         assert plan.status == "solved" and not plan.is_fallback, plan
-        ref, u0_ref = cvxpy_two_stage(soc, w, p, prices)
+        ref, u_ref = cvxpy_battery_qp(soc, w, prices, p)
+        u0_ref = u_ref[0, 0]
         assert math.isclose(plan.cost, ref, rel_tol=1e-6, abs_tol=1e-9), (plan.cost, ref)
         assert abs(plan.u0 - u0_ref) < 2e-4, (plan.u0, u0_ref)
         _check_plan(plan, soc, w, p, prices)
@@ -124,26 +90,7 @@ def test_hedging_differs_from_the_mean_and_is_bounded_by_perfect_information() -
     u0_mean = _mpc(h).solve(0.2, p @ w, prices).u[0]
 
     # the expected cost of fixing u0 to the mean-forecast decision, recourse optimal per scenario
-    kappa = PMAX * DT / CAP
-    total = 0.0
-    for pi, ws in zip(p, w, strict=True):
-        u, g, e, x = cp.Variable(h), cp.Variable(h), cp.Variable(h), cp.Variable(h + 1)
-        cons = [
-            x[0] == 0.2,
-            x[1:] == x[:-1] + kappa * ETA * u + ws + g - e,
-            u >= 0,
-            u <= 1,
-            g >= 0,
-            g <= np.maximum(0, -ws),
-            e >= 0,
-            x[1:] >= 0,
-            x[1:] <= 1,
-            u[0] == u0_mean,
-        ]
-        J = cp.sum(cp.multiply(prices, PMAX * DT * u + CAP * g)) + LAM * cp.sum(e) + RHO * cp.sum_squares(u)
-        prob = cp.Problem(cp.Minimize(J), cons)
-        prob.solve(solver=cp.CLARABEL)
-        total += pi * float(prob.value)
+    total, _ = cvxpy_battery_qp(0.2, w, prices, p, u0=u0_mean)
     assert plan.cost <= total + 1e-6
     # on this instance the hedge is a different decision, and strictly cheaper in expectation
     assert abs(plan.u0 - u0_mean) > 1e-2 and plan.cost < total - 1e-4, (plan.u0, u0_mean, plan.cost, total)
@@ -177,7 +124,8 @@ def test_zero_weight_scenarios_drop_out() -> None:
     plan = mpc.solve_scenarios(soc, w, p, prices)
     kept = _mpc(h).solve_scenarios(soc, w[[0, 2]], p[[0, 2]], prices)
     assert plan.u0 == kept.u0 and math.isclose(plan.cost, kept.cost, rel_tol=1e-14)
-    ref, u0_ref = cvxpy_two_stage(soc, w[[0, 2]], p[[0, 2]], prices)
+    ref, u_ref = cvxpy_battery_qp(soc, w[[0, 2]], prices, p[[0, 2]])
+    u0_ref = u_ref[0, 0]
     assert math.isclose(plan.cost, ref, rel_tol=1e-6, abs_tol=1e-9) and abs(plan.u0 - u0_ref) < 2e-4
     assert plan.weights[1] == 0.0 and plan.weights[3] == 0.0
     _check_plan(plan, soc, w, p, prices)

@@ -1,21 +1,17 @@
-"""Packaging: the abi3 wheel installs into a fresh venv, the stubs match the extension,
-`import instructmpc` is fast and pulls in no torch."""
+"""Packaging: the public names, the stubs match the extension, `import instructmpc` is fast and
+pulls in no torch (the wheel itself: tests/system/test_wheel.py)."""
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
-import venv
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 import instructmpc as im
-
-ROOT = Path(__file__).resolve().parent.parent
+from tests.helpers.paths import ROOT
 
 
 def test_public_names_exist() -> None:
@@ -71,35 +67,3 @@ def test_stubs_match_extension() -> None:
         cwd=ROOT / "tests",  # so the installed package, not the source tree, is checked
     )
     assert out.returncode == 0, out.stdout + out.stderr
-
-
-def _wheel(tmp_path: Path) -> Path:
-    built = sorted((ROOT / "dist").glob("instructmpc-*-abi3-*.whl"))
-    if built:
-        return built[-1]
-    subprocess.run(
-        [sys.executable, "-m", "maturin", "build", "--release", "--quiet", "--out", str(tmp_path / "dist")],
-        cwd=ROOT,
-        check=True,
-    )
-    return sorted((tmp_path / "dist").glob("instructmpc-*.whl"))[-1]
-
-
-def test_wheel_installs_into_fresh_venv(tmp_path: Path) -> None:
-    wheel = _wheel(tmp_path)
-    assert "abi3" in wheel.name
-    env_dir = tmp_path / "venv"
-    venv.EnvBuilder(with_pip=True).create(env_dir)
-    py = env_dir / "bin" / "python"
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
-    subprocess.run([str(py), "-m", "pip", "install", "-q", str(wheel)], check=True, env=env)
-    code = (
-        "import numpy as np, instructmpc as im;"
-        "P = im.solve_dare(np.eye(1), np.eye(1), np.eye(1), np.eye(1));"
-        "assert abs(P[0,0] - (1 + 5 ** 0.5) / 2) < 1e-12, P;"
-        "print(im.__file__)"
-    )
-    out = subprocess.run(
-        [str(py), "-c", code], check=True, capture_output=True, text=True, env=env, cwd=tmp_path
-    ).stdout
-    assert str(env_dir) in out

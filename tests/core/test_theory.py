@@ -26,6 +26,7 @@ from instructmpc.theory import (
     theorem1_bound,
 )
 from instructmpc.theory.scenarios import ScenarioProcess
+from tests.helpers.deps import require
 
 
 @pytest.fixture(scope="module")
@@ -133,7 +134,7 @@ def test_regret_identity_equals_direct_cost_difference(robot: exp.Plant) -> None
 
 @pytest.mark.parametrize("radius", [0.05, 100.0])
 def test_hindsight_theta_matches_cvxpy(robot: exp.Plant, radius: float) -> None:
-    cp = pytest.importorskip("cvxpy")
+    cp = require("cvxpy")
     k, T = 2, 60
     sys = _system(robot, k)
     w, phi = _episode(robot, T, 4)

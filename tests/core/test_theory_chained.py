@@ -28,6 +28,7 @@ from instructmpc.theory import (
     theorem1_bound,
     theorem1_bound_with_rates,
 )
+from tests.helpers.deps import require
 
 K = 4
 LENGTHS = (7, 12, 9)
@@ -176,7 +177,7 @@ def test_regret_quadratic_chained_is_the_sum_of_episode_quadratics(plant: exp.Pl
 def test_hindsight_of_chained_quadratic_matches_cvxpy(
     plant: exp.Plant, radius: float, active: bool, upto: int | None
 ) -> None:
-    cp = pytest.importorskip("cvxpy")
+    cp = require("cvxpy")
     p = 3
     sys = _system(plant, p)
     w, phi = _data(plant, LENGTHS, p, 9)

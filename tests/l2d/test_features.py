@@ -12,13 +12,12 @@ import warnings
 import numpy as np
 import pytest
 
-pytest.importorskip("torch")
-pytest.importorskip("transformers")
-
 from instructmpc.l2d import InvalidArgumentError, LanguageFeatures, LanguageToDistribution
 from instructmpc.l2d.hf import SuffixTruncatedWarning
 from instructmpc.l2d.reference import PerfectReader
 from instructmpc.loop.joint import JointL2D
+
+pytestmark = pytest.mark.model
 
 TASK = "Robot wind forecast: name the direction a gust hitting the robot at this step comes from, or calm"
 SCENARIOS = {
@@ -39,8 +38,8 @@ CONTEXTS = [
 
 
 @pytest.fixture(scope="module")
-def l2d() -> LanguageToDistribution:
-    return LanguageToDistribution(SCENARIOS, TASK, batch_size=8)
+def l2d(bundled_backend) -> LanguageToDistribution:  # type: ignore[no-untyped-def]
+    return LanguageToDistribution(SCENARIOS, TASK, model=bundled_backend)
 
 
 def _plain_last_hidden(l2d: LanguageToDistribution, ids: list[int]) -> np.ndarray:

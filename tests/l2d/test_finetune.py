@@ -12,6 +12,7 @@ import pytest
 from instructmpc.finetune import PreferencePair, PreferenceStore, preference_pairs, scenario_distances
 from instructmpc.finetune.store import TornLineWarning
 from instructmpc.l2d import InvalidArgumentError
+from tests.helpers.deps import require
 
 TASK = "Robot wind forecast: name the direction a gust hitting the robot at this step comes from, or calm"
 
@@ -75,9 +76,9 @@ def test_store_is_durable_deduplicated_and_survives_a_torn_line(tmp_path) -> Non
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):  # type: ignore[no-untyped-def]
-    """One short DPO round on the real model; returns (l2d, pairs, before, after, adapter dir)."""
-    pytest.importorskip("torch")
-    pytest.importorskip("peft")
+    """One short DPO round on the real model (its own: the round changes its weights); returns
+    (l2d, pairs, before, after, adapter dir)."""
+    require("peft")
     from instructmpc.finetune import DpoSettings, dpo_round, save_adapter
     from instructmpc.l2d import LanguageToDistribution
 
@@ -101,6 +102,7 @@ def trained(tmp_path_factory):  # type: ignore[no-untyped-def]
     return l2d, contexts, before, after, adir, metrics
 
 
+@pytest.mark.model
 def test_one_short_dpo_round_raises_the_chosen_probability(trained) -> None:  # type: ignore[no-untyped-def]
     l2d, _, before, after, _, metrics = trained
     j = l2d.names.index("west")
@@ -109,6 +111,7 @@ def test_one_short_dpo_round_raises_the_chosen_probability(trained) -> None:  # 
     np.testing.assert_allclose(after.sum(axis=1), 1.0, atol=1e-12)
 
 
+@pytest.mark.model
 def test_adapter_save_and_reload_reproduce_probabilities(trained) -> None:  # type: ignore[no-untyped-def]
     from instructmpc.finetune import load_adapter
     from instructmpc.finetune.dpo import ADAPTER_META, latest_adapter
@@ -125,9 +128,10 @@ def test_adapter_save_and_reload_reproduce_probabilities(trained) -> None:  # ty
     np.testing.assert_allclose(fresh.probabilities(contexts), after, atol=1e-5, rtol=0)
 
 
+@pytest.mark.model
 def test_trl_engine_runs_one_round_and_moves_toward_chosen(tmp_path) -> None:  # type: ignore[no-untyped-def]
     """The reference implementation (trl DPOTrainer + peft LoRA) on 2 steps."""
-    pytest.importorskip("trl")
+    require("trl")
     from instructmpc.finetune import DpoSettings, dpo_round
     from instructmpc.l2d import LanguageToDistribution
 

@@ -16,9 +16,6 @@ import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-pytest.importorskip("torch")
-pytest.importorskip("transformers")
-
 from instructmpc.l2d import (
     InvalidArgumentError,
     LanguageToDistribution,
@@ -28,6 +25,7 @@ from instructmpc.l2d import (
     ScoringFallbackWarning,
 )
 from instructmpc.l2d.hf import SuffixTruncatedWarning
+from tests.helpers.deps import require
 
 TASK = "Robot wind forecast: name the direction a gust hitting the robot at this step comes from, or calm"
 
@@ -44,8 +42,8 @@ def _scenarios() -> dict[str, np.ndarray]:
 
 
 @pytest.fixture(scope="module")
-def l2d() -> LanguageToDistribution:
-    return LanguageToDistribution(_scenarios(), TASK, batch_size=8)
+def l2d(bundled_backend) -> LanguageToDistribution:  # type: ignore[no-untyped-def]
+    return LanguageToDistribution(_scenarios(), TASK, model=bundled_backend)
 
 
 CONTEXTS = [
@@ -57,6 +55,7 @@ CONTEXTS = [
 ]
 
 
+@pytest.mark.model
 def test_probabilities_are_a_distribution_in_dict_order(l2d: LanguageToDistribution) -> None:
     p = l2d.probabilities(CONTEXTS)
     assert p.shape == (len(CONTEXTS), 4)
@@ -72,6 +71,7 @@ def test_probabilities_are_a_distribution_in_dict_order(l2d: LanguageToDistribut
     assert l2d.stats["cache_hits"] == hits + len(CONTEXTS) + 1
 
 
+@pytest.mark.model
 def test_scores_match_a_plain_full_prompt_forward(l2d: LanguageToDistribution) -> None:
     """Prefix-KV reuse + left padding + logits_to_keep give the log-probs of a naive forward."""
     import torch
@@ -89,6 +89,7 @@ def test_scores_match_a_plain_full_prompt_forward(l2d: LanguageToDistribution) -
             assert math.isclose(lp[i, j], float(ref[tok]), abs_tol=2e-4), (c, cand)
 
 
+@pytest.mark.model
 def test_predict_is_p_times_trajectories(l2d: LanguageToDistribution) -> None:
     p = l2d.probabilities(CONTEXTS)
     w_hat = l2d.predict(CONTEXTS)
@@ -115,6 +116,7 @@ _ADVERSARIAL = st.one_of(
 )
 
 
+@pytest.mark.model
 @settings(
     max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture]
 )
@@ -130,6 +132,8 @@ def test_predictions_never_leave_the_scenario_hull(l2d: LanguageToDistribution, 
 
 
 def test_model_load_errors_name_the_path(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    require("torch")  # the errors come from transformers; no model is loaded
+    require("transformers")
     missing = tmp_path / "no-such-model"
     with pytest.raises(ModelLoadError, match="no-such-model") as err:
         LanguageToDistribution(_scenarios(), TASK, model=missing)
@@ -141,6 +145,7 @@ def test_model_load_errors_name_the_path(tmp_path) -> None:  # type: ignore[no-u
         LanguageToDistribution(_scenarios(), TASK, model=tmp_path / "empty")
 
 
+@pytest.mark.model
 def test_mid_run_scoring_failure_falls_back_to_last_good(l2d: LanguageToDistribution, monkeypatch) -> None:  # type: ignore[no-untyped-def]
     backend = l2d.backend
     l2d = LanguageToDistribution(_scenarios(), TASK, model=backend, fallback="last_good")  # on request only
@@ -230,6 +235,7 @@ def test_scenario_library_roundtrip_and_estimation(tmp_path) -> None:  # type: i
         LanguageToDistribution(back, TASK, model=_FakeBackend()).probabilities(["x"])
 
 
+@pytest.mark.model
 def test_a_local_checkpoint_directory_works_by_path(l2d: LanguageToDistribution) -> None:
     """Any local Hugging Face checkpoint by path: here the cached safetensors copy of the bundled model."""
     from instructmpc.l2d.hf import bundled_model_dir
@@ -296,6 +302,7 @@ def test_default_fallback_is_the_uniform_prior_not_the_last_forecast() -> None:
         assert err.value.argument == argument
 
 
+@pytest.mark.model
 def test_a_suffix_longer_than_the_window_is_cut_with_one_warning_per_context(l2d: LanguageToDistribution) -> None:
     """The cut keeps the last ``max_suffix_tokens`` tokens (checked against a plain forward)
     and warns the first time each distinct suffix is cut, not on every call."""

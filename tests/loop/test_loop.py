@@ -11,14 +11,12 @@ import sys
 import textwrap
 import time
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 import instructmpc as im
-
-pytest.importorskip("torch")
+from tests.helpers.paths import DOCS
 
 A = np.array([[1.0, 0.5], [0.0, 1.0]])
 B = np.array([[0.0], [0.5]])
@@ -62,8 +60,9 @@ def mpc() -> im.LqMpc:
 
 
 @pytest.fixture(scope="module")
-def l2d() -> im.LanguageToDistribution:
-    return im.LanguageToDistribution(im.ScenarioLibrary.from_dict(SCEN), TASK)
+def l2d(bundled_backend) -> im.LanguageToDistribution:  # type: ignore[no-untyped-def]
+    """On the shared model: for loops that do not train (no DPO round, no adapter loaded)."""
+    return im.LanguageToDistribution(im.ScenarioLibrary.from_dict(SCEN), TASK, bundled_backend)
 
 
 def run_episode(loop: im.InstructMPC, seed: int) -> tuple[float, float, np.ndarray]:
@@ -86,9 +85,10 @@ def run_episode(loop: im.InstructMPC, seed: int) -> tuple[float, float, np.ndarr
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory, mpc, l2d):  # type: ignore[no-untyped-def]
+def trained(tmp_path_factory, mpc):  # type: ignore[no-untyped-def]
     """Zero-shot on the evaluation episode, then two learning episodes (one DPO round), then the
-    same evaluation episode again."""
+    same evaluation episode again; on a model of its own (the round changes its weights)."""
+    l2d = im.LanguageToDistribution(im.ScenarioLibrary.from_dict(SCEN), TASK)
     run_dir = tmp_path_factory.mktemp("loop") / "run"
     zero = run_episode(im.InstructMPC(mpc, l2d, None, learning=False), 99)
     loop = im.InstructMPC(
@@ -97,9 +97,10 @@ def trained(tmp_path_factory, mpc, l2d):  # type: ignore[no-untyped-def]
     for e in range(2):
         run_episode(loop, e)
     after = run_episode(im.InstructMPC(mpc, l2d, None, learning=False), 99)
-    return {"zero": zero, "after": after, "loop": loop, "run_dir": run_dir}
+    return {"zero": zero, "after": after, "loop": loop, "run_dir": run_dir, "l2d": l2d}
 
 
+@pytest.mark.model
 def test_one_dpo_round_raises_p_true_at_events_and_lowers_cost(trained) -> None:  # type: ignore[no-untyped-def]
     (c0, p0, _), (c1, p1, _) = trained["zero"], trained["after"]
     assert trained["loop"].rounds_done == 1
@@ -111,10 +112,11 @@ def test_one_dpo_round_raises_p_true_at_events_and_lowers_cost(trained) -> None:
     assert oracle <= c1 + 1e-9
 
 
-def test_reopening_the_run_dir_resumes_rounds_pairs_and_adapter(trained, mpc, l2d) -> None:  # type: ignore[no-untyped-def]
+@pytest.mark.model
+def test_reopening_the_run_dir_resumes_rounds_pairs_and_adapter(trained, mpc) -> None:  # type: ignore[no-untyped-def]
     loop = trained["loop"]
     ctx = episode(99)[1]
-    expect = l2d.probabilities(ctx)  # the tuned model (the adapter is loaded in l2d's backend)
+    expect = trained["l2d"].probabilities(ctx)  # the tuned model (the adapter is loaded in its backend)
     fresh = im.LanguageToDistribution(im.ScenarioLibrary.from_dict(SCEN), TASK)  # a new process would do this
     before = fresh.probabilities(ctx)
     again = im.InstructMPC(mpc, fresh, trained["run_dir"], threshold=60, rounds=1)
@@ -127,6 +129,7 @@ def test_reopening_the_run_dir_resumes_rounds_pairs_and_adapter(trained, mpc, l2
     assert len(stored) == again.pairs
 
 
+@pytest.mark.model
 def test_loop_without_learning_equals_a_rust_rollout_with_the_same_predictions(mpc, l2d) -> None:  # type: ignore[no-untyped-def]
     loop = im.InstructMPC(mpc, l2d, None, learning=False, episode_length=T)
     w, ctx, _ = episode(5)
@@ -146,6 +149,7 @@ def test_loop_without_learning_equals_a_rust_rollout_with_the_same_predictions(m
     np.testing.assert_allclose(np.array(states), r.states, atol=1e-10)
 
 
+@pytest.mark.model
 def test_pairs_follow_the_distance_rule_including_the_shorter_tail_windows(mpc, l2d) -> None:  # type: ignore[no-untyped-def]
     loop = im.InstructMPC(mpc, l2d, None, threshold=10_000, pair_rule="all", pairs_per_step=None)
     w, ctx, _ = episode(7)
@@ -169,6 +173,7 @@ def test_pairs_follow_the_distance_rule_including_the_shorter_tail_windows(mpc, 
     assert len({p.context for p in pairs}) == len(set(ctx))  # one set of pairs per new context
 
 
+@pytest.mark.model
 def test_bad_input_is_a_typed_value_error_naming_the_argument(mpc, l2d) -> None:  # type: ignore[no-untyped-def]
     from instructmpc.loop import LoopInputError, LoopStateError
 
@@ -199,6 +204,7 @@ def test_bad_input_is_a_typed_value_error_naming_the_argument(mpc, l2d) -> None:
         im.InstructMPC(im.LqMpc(A, B, Q, R, horizon=K + 1), l2d, None)
 
 
+@pytest.mark.model
 def test_another_scenario_set_or_prompt_on_the_same_run_dir_is_an_error(tmp_path, mpc, l2d) -> None:  # type: ignore[no-untyped-def]
     from instructmpc.loop import RunDirMismatchError
 
@@ -213,6 +219,7 @@ def test_another_scenario_set_or_prompt_on_the_same_run_dir_is_an_error(tmp_path
         im.InstructMPC(mpc, reworded, tmp_path / "r")
 
 
+@pytest.mark.model
 def test_a_torn_last_line_of_the_seen_file_is_dropped_with_a_warning(tmp_path, mpc, l2d) -> None:  # type: ignore[no-untyped-def]
     loop = im.InstructMPC(mpc, l2d, tmp_path / "r", threshold=10_000)
     run_episode(loop, 3)
@@ -225,6 +232,8 @@ def test_a_torn_last_line_of_the_seen_file_is_dropped_with_a_warning(tmp_path, m
     assert len(seen.read_text().splitlines()) == n and again.pairs == loop.pairs
 
 
+@pytest.mark.model
+@pytest.mark.slow
 def test_sigkill_mid_run_loses_no_reported_pair(tmp_path) -> None:  # type: ignore[no-untyped-def]
     """A child process runs the loop and prints the store size after each acknowledged batch; it
     is killed with SIGKILL while a (background) DPO round trains; reopening the run_dir finds every
@@ -282,6 +291,7 @@ def test_sigkill_mid_run_loses_no_reported_pair(tmp_path) -> None:  # type: igno
     assert not list((run_dir / "adapters").glob("round-*")) if (run_dir / "adapters").exists() else True
 
 
+@pytest.mark.model
 def test_background_round_keeps_act_answering_and_swaps_the_adapter(tmp_path, mpc) -> None:  # type: ignore[no-untyped-def]
     l2d = im.LanguageToDistribution(SCEN, TASK)
     loop = im.InstructMPC(mpc, l2d, tmp_path / "bg", threshold=40, rounds=1, training="background",
@@ -313,6 +323,7 @@ def test_background_round_keeps_act_answering_and_swaps_the_adapter(tmp_path, mp
     assert (tmp_path / "bg" / "adapters" / "round-0001" / "adapter_model.safetensors").is_file()
 
 
+@pytest.mark.model
 def test_joint_l2d_is_the_product_of_its_modules(l2d) -> None:  # type: ignore[no-untyped-def]
     k, n = 2, 1
     base = np.full((k, n), 0.5)
@@ -365,8 +376,9 @@ class _HorizonController:
         return -forecast.mean[0]
 
 
+@pytest.mark.model
 def test_the_docs_example_runs(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    doc = (Path(__file__).resolve().parent.parent / "docs" / "loop.md").read_text()
+    doc = (DOCS / "loop.md").read_text()
     code = doc.split("```python\n", 1)[1].split("```", 1)[0]
     res = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True,
                          timeout=300, check=False,

@@ -15,6 +15,7 @@ import pytest
 import instructmpc as im
 from instructmpc.envs import robot as R
 from instructmpc.loop import AffineHead, InstructMPC, LoopInputError, OgdSettings, RunDirMismatchError
+from tests.helpers.paths import DOCS
 
 K = 4
 
@@ -217,13 +218,14 @@ def test_tailored_gradient_matches_finite_differences(plant: Any) -> None:
         np.testing.assert_allclose(np.asarray(grad), fd, rtol=1e-6, atol=1e-8)
 
 
-def test_head_at_theta0_reproduces_the_l2d_on_the_bundled_model(plant: Any) -> None:
+@pytest.mark.model
+def test_head_at_theta0_reproduces_the_l2d_on_the_bundled_model(plant: Any, bundled_backend: Any) -> None:
     from instructmpc.l2d import LanguageFeatures
 
     env, _ = plant
     lib = R.build_scenario_library(env, k=K, episodes=30, seed=1)
     mpc = im.LqMpc(env.A, env.B, env.Q, env.R, horizon=K)
-    l2d = im.LanguageToDistribution(lib, R.ROBOT_TASK, batch_size=8, calibration=("N/A",))
+    l2d = im.LanguageToDistribution(lib, R.ROBOT_TASK, bundled_backend, calibration=("N/A",))
     basis = [
         "Weather radar: a gust from the north is coming.",
         "Expect a strong westerly gust this step.",
@@ -243,12 +245,13 @@ def test_head_at_theta0_reproduces_the_l2d_on_the_bundled_model(plant: Any) -> N
     np.testing.assert_allclose(loop.last_forecast.probabilities, l2d.probabilities(contexts[3:4])[0], atol=1e-15)
 
 
+@pytest.mark.model
 def test_the_docs_example_runs(tmp_path: Path) -> None:
     import os
     import subprocess
     import sys
 
-    doc = (Path(__file__).resolve().parent.parent / "docs" / "loop.md").read_text()
+    doc = (DOCS / "loop.md").read_text()
     code = doc.split("## The provable learner", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
     env = {**os.environ, "INSTRUCTMPC_TORCH_THREADS": "1"}
     res = subprocess.run(

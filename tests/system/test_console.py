@@ -6,6 +6,7 @@ References are independent of the console: the classic shadow robot against the 
 L2D itself (loop paused, so no step runs meanwhile).
 """
 
+# ruff: noqa: E402
 from __future__ import annotations
 
 import contextlib
@@ -18,8 +19,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-pytest.importorskip("starlette")
-pytest.importorskip("httpx")
+from tests.helpers.deps import require
+
+# the console's web stack, checked before its imports (hence ruff: noqa: E402 above)
+require("starlette")
+require("httpx")  # TestClient's transport
 
 from starlette.testclient import TestClient
 
@@ -126,6 +130,7 @@ def test_config_rejects_bad_values_naming_the_argument() -> None:
     assert ConsoleConfig().run_dir == "results/console-run"  # never the committed results/robot store
 
 
+@pytest.mark.model
 def test_state_has_the_documented_fields_and_advances(console: Console) -> None:
     s = console.state()
     documented = "t scenarios probabilities context cost classic_cost pairs rounds training position"
@@ -140,6 +145,7 @@ def test_state_has_the_documented_fields_and_advances(console: Console) -> None:
     assert later["steps_total"] > s["steps_total"]
 
 
+@pytest.mark.model
 def test_finished_episode_costs_match_independent_rollouts(console: Console) -> None:
     ep0 = console.state()["episodes"][0]
     assert ep0["episode"] == 0 and ep0["seed"] == [SEED, 0]
@@ -158,6 +164,7 @@ def test_finished_episode_costs_match_independent_rollouts(console: Console) -> 
     assert ep0["cost"] == pytest.approx(reference_cost(ep.w, w_hat), rel=1e-6, abs=1e-3)
 
 
+@pytest.mark.model
 def test_shadow_trail_is_the_classic_rollout_of_the_current_episode(console: Console) -> None:
     s = console.pause()
     try:
@@ -170,6 +177,7 @@ def test_shadow_trail_is_the_classic_rollout_of_the_current_episode(console: Con
         console.resume()
 
 
+@pytest.mark.model
 def test_instruction_becomes_the_context_from_the_next_step(console: Console) -> None:
     text = "Weather radar: a strong gust from the west arrives now."
     before = console.pause()
@@ -197,6 +205,7 @@ def test_instruction_becomes_the_context_from_the_next_step(console: Console) ->
         console.resume()
 
 
+@pytest.mark.model
 def test_a_newer_instruction_supersedes_a_pending_one(console: Console) -> None:
     console.pause()
     try:
@@ -211,6 +220,7 @@ def test_a_newer_instruction_supersedes_a_pending_one(console: Console) -> None:
     assert status[a["id"]] == "superseded" and status[b["id"]] == "applied"
 
 
+@pytest.mark.model
 def test_instruction_limits_and_bad_payloads(console: Console) -> None:
     limit = MAX_INSTRUCTION_CHARS
     assert limit == 500 and console.state()["limits"]["max_instruction_chars"] == limit
@@ -234,6 +244,7 @@ def test_instruction_limits_and_bad_payloads(console: Console) -> None:
     assert c.post("/api/instruction", content=big, headers={"content-type": "application/json"}).status_code == 413
 
 
+@pytest.mark.model
 def test_rate_control(console: Console) -> None:
     lo, hi = console.state()["limits"]["min_rate"], console.state()["limits"]["max_rate"]
     for bad in (0, lo / 2, hi * 2, "fast", True, None):
@@ -252,6 +263,7 @@ def test_rate_control(console: Console) -> None:
     wait_for(console.state, lambda s: s["steps_total"] > n1 + 10, timeout=20)
 
 
+@pytest.mark.model
 def test_event_stream_sends_state_then_steps_and_disconnects_cleanly(console: Console) -> None:
     broadcaster = console.app.state.broadcaster
     for _ in range(3):  # clients that read a little and vanish
@@ -274,6 +286,7 @@ def test_event_stream_sends_state_then_steps_and_disconnects_cleanly(console: Co
     wait_for(console.state, lambda s: s["steps_total"] > n + 5, timeout=20)  # the loop kept running
 
 
+@pytest.mark.model
 def test_stream_limit_returns_503(console: Console) -> None:
     limit = console.app.state.broadcaster.max_subscribers
     with contextlib.ExitStack() as stack:
@@ -284,6 +297,7 @@ def test_stream_limit_returns_503(console: Console) -> None:
         assert extra.status_code == 503
 
 
+@pytest.mark.model
 def test_flood_is_limited_and_does_not_stop_the_loop(console: Console) -> None:
     flooder = TestClient(console.app, base_url=BASE, client=("127.0.0.9", 40000))  # its own bucket
     n0 = console.state()["steps_total"]
@@ -298,6 +312,7 @@ def test_flood_is_limited_and_does_not_stop_the_loop(console: Console) -> None:
     assert console.post("/api/rate", {"steps_per_second": 50.0}).status_code == 200  # other clients unaffected
 
 
+@pytest.mark.model
 def test_page_and_assets_are_local_and_locked_down(console: Console) -> None:
     r = console.client.get("/")
     assert r.status_code == 200 and 'id="plant-canvas"' in r.text and 'id="bars"' in r.text
@@ -316,6 +331,7 @@ def test_page_and_assets_are_local_and_locked_down(console: Console) -> None:
     assert console.client.get("/api/state", headers={"host": "evil.example"}).status_code == 400
 
 
+@pytest.mark.model
 def test_learning_state_and_control_during_a_background_round(console: Console) -> None:
     assert console.post("/api/radar", {"enabled": "yes"}).status_code == 422
     assert console.post("/api/radar", {"enabled": True}).json() == {"enabled": True}
@@ -345,6 +361,7 @@ def test_learning_state_and_control_during_a_background_round(console: Console) 
     assert s["radar_enabled"] is False and s["context_source"] == "operator"
 
 
+@pytest.mark.model
 def test_stop_leaves_a_consistent_run_dir_and_reopening_resumes(tmp_path: Path) -> None:
     cfg = ConsoleConfig(
         run_dir=str(tmp_path), steps_per_second=50.0, seed=11, T=T, threshold=10_000, history_episodes=100

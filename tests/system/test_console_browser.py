@@ -26,6 +26,10 @@ from typing import Any
 
 import pytest
 
+from tests.helpers.deps import unavailable
+
+pytestmark = [pytest.mark.browser, pytest.mark.model]  # the console in the subprocess loads the model
+
 CHROMIUM = shutil.which("chromium")
 CHROMEDRIVER = shutil.which("chromedriver")
 
@@ -37,9 +41,7 @@ def _require_browser() -> None:
     except ImportError:
         missing.append("selenium")
     if missing:
-        if os.environ.get("CI"):
-            pytest.fail(f"CI must run the browser test but {missing} are missing (make browser; the test extra)")
-        pytest.skip(f"{missing} not installed (make browser)")
+        unavailable(f"{missing} are not installed (make browser; selenium is in the test extra)")
 
 
 def _free_port() -> int:

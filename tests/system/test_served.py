@@ -1,15 +1,14 @@
 """The served L2D backend against a real llama-cpp-python server on the bundled GGUF.
 
-The server tests start ``python -m llama_cpp.server`` on a free loopback port and are skipped
-only when llama_cpp is not importable. The reference is the local transformers backend on the
-same model (dequantized weights), which is independent of the HTTP path. A tiny real HTTP
-handler on loopback stands in for a server only to produce malformed answers, which a real
-server does not.
+The server tests (marker ``server``) start ``python -m llama_cpp.server`` on a free loopback
+port; without llama_cpp they are skipped, and fail under CI. The reference is the local
+transformers backend on the same model (dequantized weights), which is independent of the HTTP
+path. A tiny real HTTP handler on loopback stands in for a server only to produce malformed
+answers, which a real server does not.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import pickle
@@ -44,11 +43,6 @@ from instructmpc.l2d.served import (
     ServerHTTPError,
     ServerTimeoutError,
     ServerUnreachableError,
-)
-
-HAS_LLAMA = importlib.util.find_spec("llama_cpp") is not None
-needs_llama = pytest.mark.skipif(
-    not HAS_LLAMA, reason="llama-cpp-python is not installed (pip install 'instructmpc[server]')"
 )
 
 
@@ -215,6 +209,8 @@ def test_http_client_error_is_typed_and_not_retried(scripted) -> None:  # type: 
 
 
 # -- a real llama-cpp-python server -----------------------------------------------------------
+# (marker `server`: llama_cpp is checked before each test, tests/conftest.py; `model` where the
+# local transformers model is loaded too, as the reference or as the model to fine-tune)
 @pytest.fixture(scope="module")
 def server() -> Iterator[Any]:
     from instructmpc.serve_model import LlamaServerProcess, ServeSettings
@@ -241,11 +237,12 @@ def server_f32() -> Iterator[Any]:
 
 
 @pytest.fixture(scope="module")
-def local_l2d() -> LanguageToDistribution:
-    return LanguageToDistribution(_library(), ROBOT_TASK, examples=few_shot_examples())
+def local_l2d(bundled_backend) -> LanguageToDistribution:  # type: ignore[no-untyped-def]
+    return LanguageToDistribution(_library(), ROBOT_TASK, bundled_backend, examples=few_shot_examples())
 
 
-@needs_llama
+@pytest.mark.server
+@pytest.mark.model
 def test_served_probabilities_match_the_local_model(server, local_l2d) -> None:  # type: ignore[no-untyped-def]
     contexts = robot_contexts(24, seed=1)
     served = LanguageToDistribution(_library(), ROBOT_TASK, model=server.url, examples=few_shot_examples())
@@ -266,7 +263,8 @@ def test_served_probabilities_match_the_local_model(server, local_l2d) -> None: 
     assert "SmolLM2" in served.backend.identifier
 
 
-@needs_llama
+@pytest.mark.server
+@pytest.mark.model
 def test_dequantized_server_matches_the_local_model_closely(server_f32, local_l2d) -> None:  # type: ignore[no-untyped-def]
     """With the same (float32) weights on both sides, the served path (prompt text, server-side
     tokenization, top-N parsing, softmax) reproduces the local scores to float rounding; the raw
@@ -282,13 +280,14 @@ def test_dequantized_server_matches_the_local_model_closely(server_f32, local_l2
     np.testing.assert_allclose(lp_srv, lp_loc, atol=0.02)  # llama.cpp keeps its KV cache in float16
 
 
-@needs_llama
-def test_multi_token_candidates_are_chained(server_f32) -> None:  # type: ignore[no-untyped-def]
+@pytest.mark.server
+@pytest.mark.model
+def test_multi_token_candidates_are_chained(server_f32, bundled_backend) -> None:  # type: ignore[no-untyped-def]
     """Names of several tokens (llama-cpp-python has no usable echo): a next-token request per
     candidate token prefix, summed, equals the local backend's multi-token score."""
     names = ["calm", "strong gust", "north-easterly wind", "gust from the south"]
     lib = ScenarioLibrary.from_dict({n: np.zeros((2, 4)) for n in names})
-    local = LanguageToDistribution(lib, ROBOT_TASK)
+    local = LanguageToDistribution(lib, ROBOT_TASK, bundled_backend)
     served = LanguageToDistribution(lib, ROBOT_TASK, model=server_f32.url)
     assert served.backend.mode_for(served.candidates) == "chain"
     assert served.backend._pieces(" north-easterly wind") == [" north", "-", "e", "aster", "ly", " wind"]
@@ -296,7 +295,8 @@ def test_multi_token_candidates_are_chained(server_f32) -> None:  # type: ignore
     np.testing.assert_allclose(served.logits(contexts), local.logits(contexts), atol=0.02)
 
 
-@needs_llama
+@pytest.mark.server
+@pytest.mark.model
 def test_candidates_outside_the_first_top_n_are_asked_again(server, local_l2d) -> None:  # type: ignore[no-untyped-def]
     contexts = robot_contexts(3, seed=3)
     narrow = ServedBackend(server.url, ServedSettings(top_logprobs=1))
@@ -311,7 +311,7 @@ def test_candidates_outside_the_first_top_n_are_asked_again(server, local_l2d) -
         capped.score(*args)
 
 
-@needs_llama
+@pytest.mark.server
 def test_too_long_prompt_is_an_http_error(server) -> None:  # type: ignore[no-untyped-def]
     backend = ServedBackend(server.url, ServedSettings(max_retries=2, backoff=0.05))
     with pytest.raises(ServerHTTPError) as info:
@@ -320,7 +320,7 @@ def test_too_long_prompt_is_an_http_error(server) -> None:  # type: ignore[no-un
     assert backend.stats["requests"] == 1
 
 
-@needs_llama
+@pytest.mark.server
 def test_stalled_server_times_out_after_retries_with_backoff() -> None:
     from instructmpc.serve_model import LlamaServerProcess, ServeSettings
 
@@ -341,7 +341,8 @@ def test_stalled_server_times_out_after_retries_with_backoff() -> None:
         assert 2.0 <= elapsed < 6.0
 
 
-@needs_llama
+@pytest.mark.server
+@pytest.mark.model
 def test_killed_server_gives_typed_errors_not_a_prior(local_l2d) -> None:  # type: ignore[no-untyped-def]
     from instructmpc.serve_model import LlamaServerProcess, ServeSettings
 
@@ -356,7 +357,8 @@ def test_killed_server_gives_typed_errors_not_a_prior(local_l2d) -> None:  # typ
     assert l2d.stats["fallbacks"] == 0
 
 
-@needs_llama
+@pytest.mark.server
+@pytest.mark.model
 def test_dpo_adapter_reaches_the_server(tmp_path, local_l2d) -> None:  # type: ignore[no-untyped-def]
     """A LoRA trained by DPO (locally), converted to GGUF and loaded by a restarted server,
     gives the tuned model's probabilities (float32 server, so that quantization error does not
@@ -396,7 +398,8 @@ def test_dpo_adapter_reaches_the_server(tmp_path, local_l2d) -> None:  # type: i
     assert lp_diff < 0.02  # a wrong q/k row permutation or LoRA scale would show far above this
 
 
-@needs_llama
+@pytest.mark.server
+@pytest.mark.model
 def test_adapter_without_a_managed_server_is_refused(server, tmp_path) -> None:  # type: ignore[no-untyped-def]
     from instructmpc.finetune import DpoSettings, attach_lora, save_adapter
     from instructmpc.l2d.hf import HFCausalLMBackend
@@ -417,7 +420,8 @@ def test_adapter_without_a_managed_server_is_refused(server, tmp_path) -> None: 
     assert l2d.backend is hf
 
 
-@needs_llama
+@pytest.mark.server
+@pytest.mark.model
 def test_the_loop_fine_tunes_a_served_l2d_through_a_local_copy(tmp_path) -> None:  # type: ignore[no-untyped-def]
     """im.InstructMPC with a served L2D and a local train_backend: the round trains locally, the
     adapter reaches the (restarted) server, and the served scores follow the tuned local model."""
