@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -38,7 +39,10 @@ def test_contexts_announce_gusts_and_hold_calm_reports() -> None:
     ctx = gen.contexts(ep, rng)
     assert len(ctx) == 240
     for g in R.GUST_STEPS:
-        assert R.compass_direction(ep.wind[g]) in ctx[g] or R._ADJ[R.compass_direction(ep.wind[g])] in ctx[g]
+        # whole words ("north-easterly" is one): "east" must not match inside "northeast"
+        words = set(re.findall(r"[\w-]+", ctx[g]))
+        direction = R.compass_direction(ep.wind[g])
+        assert direction in words or R._ADJ[direction] in words, (direction, ctx[g])
     assert ctx[50] == ctx[60] == ctx[70]  # the calm report is held between announcements
     assert len(set(ctx)) <= 10 * 2 + 11
     held = R.RobotContextGenerator(families=R.HELD_OUT_FAMILIES, distractor_prob=0.0).contexts(
@@ -272,7 +276,7 @@ def test_sigkill_mid_run_then_resume_loses_no_pair(tmp_path) -> None:  # type: i
 
 
 @pytest.mark.model
-def test_live_mode_turns_typed_lines_into_contexts(experiment, capsys) -> None:  # type: ignore[no-untyped-def]
+def test_live_mode_turns_typed_lines_into_contexts(experiment, capsys, monkeypatch) -> None:  # type: ignore[no-untyped-def]
     """`--live`: each line read from the stream becomes the context from the next step on, the
     predictions follow it, and the episode's pairs go into the store."""
     import io
@@ -282,15 +286,26 @@ def test_live_mode_turns_typed_lines_into_contexts(experiment, capsys) -> None: 
     line = "Weather radar: a strong gust from the west arrives now."
     stream = io.StringIO(line + "\n")
     loop = experiment.loop
-    before, rounds_before = loop.pairs, loop.rounds_done
+    before = loop.pairs
+    # each step's context, and the L2D's probabilities of it with the weights of that step (a
+    # DPO round may run during the episode and change them)
+    given: list[tuple[str, np.ndarray]] = []
+    act = loop.act
+
+    def recording_act(x, context, **kw):  # type: ignore[no-untyped-def]
+        u = act(x, context, **kw)
+        given.append((context, loop.l2d.probabilities([context])[0]))
+        return u
+
+    monkeypatch.setattr(loop, "act", recording_act)
     res = run_live(experiment, step_seconds=0.01, stream=stream)
     out = capsys.readouterr().out
     assert f"new context: {line!r}" in out
     first = next(int(s.split("=")[1].split()[0]) for s in out.splitlines() if "new context" in s)
-    # From the step the line arrived on, the L2D was given that line (a DPO round may have
-    # run later in the episode, so compare only up to the first one).
-    if rounds_before == loop.rounds_done:
-        expect = loop.l2d.probabilities([line])[0]
-        np.testing.assert_allclose(res.probs[first], expect, atol=1e-6)
+    # From the step the line arrived on, the L2D was given that line, and the forecast is its
+    # probabilities for that line, whether or not a DPO round ran meanwhile.
+    assert len(given) == len(res.probs) and [c for c, _ in given[first:]] == [line] * (len(given) - first)
+    np.testing.assert_allclose(res.probs[first], given[first][1], atol=1e-6)
+    np.testing.assert_allclose(res.probs, np.stack([p for _, p in given]), atol=1e-6)
     assert loop.pairs > before
     assert np.isfinite(res.cost)

@@ -218,9 +218,18 @@ def test_failed_solve_returns_safe_fallback() -> None:
     for arr in (p.u, p.soc, p.grid_serve, p.spill, p.scenario_costs):
         assert np.all(np.isfinite(arr))
     assert np.all((p.soc >= 0) & (p.soc <= 1)) and math.isfinite(p.cost)
-    # a previous plan (from `solve` or `solve_scenarios`) is shifted
-    good = _mpc(h).solve(0.1, w[0], prices)
+    # a previous plan (from `solve` or `solve_scenarios`) of the same controller is shifted
     assert bad.solve_scenarios(0.1, w, [0.3, 0.7], prices).status == "fallback_shifted"
     bad.reset()
     assert bad.solve_scenarios(0.1, w, [0.3, 0.7], prices).status == "fallback_zero"
+    # one controller: a solved plan, then a failed solve (prices so badly scaled that Clarabel
+    # declares the problem infeasible) falls back to that plan's u shifted by one step
+    mpc = _mpc(h)
+    good = mpc.solve(0.1, w[0], prices)
     assert good.status == "solved"
+    assert np.any(good.u[1:] > 0.1)  # a plan whose shift differs from u = 0
+    shifted = mpc.solve_scenarios(0.1, w, [0.3, 0.7], prices * 1e12)
+    assert shifted.status == "fallback_shifted" and shifted.is_fallback, shifted.solver_status
+    assert shifted.u0 == good.u[1]
+    np.testing.assert_allclose(shifted.u, np.tile(np.r_[good.u[1:], 0.0], (2, 1)), rtol=0, atol=1e-12)
+    assert np.all((shifted.soc >= 0) & (shifted.soc <= 1)) and math.isfinite(shifted.cost)

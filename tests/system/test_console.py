@@ -332,33 +332,48 @@ def test_page_and_assets_are_local_and_locked_down(console: Console) -> None:
 
 
 @pytest.mark.model
-def test_learning_state_and_control_during_a_background_round(console: Console) -> None:
-    assert console.post("/api/radar", {"enabled": "yes"}).status_code == 422
-    assert console.post("/api/radar", {"enabled": True}).json() == {"enabled": True}
-    try:
-        s = wait_for(console.state, lambda x: x["context_source"] == "radar", timeout=20)
-        seen_training = wait_for(console.state, lambda x: x["training"] or x["rounds"] >= 1, timeout=120)
-        if seen_training["training"]:
+def test_learning_state_and_control_during_a_background_round(tmp_path: Path) -> None:
+    """A console of its own, so that its one DPO round runs during this test (the module's
+    console has rounds of its own, which could all be over by now): the operator's initial
+    context alone gives fewer pairs than the threshold, the radar relay's reports reach it."""
+    threshold = 6
+    cfg = ConsoleConfig(
+        run_dir=str(tmp_path), steps_per_second=50.0, seed=SEED, T=T, threshold=threshold, max_subscribers=4,
+        dpo=DpoSettings(max_steps=2, batch_size=4), max_rounds=1, history_episodes=100,
+    )  # fmt: skip
+    app = create_app(cfg)
+    with TestClient(app, base_url=BASE) as client:
+        console = Console(client, app)
+        start = wait_for(console.state, lambda s: s["status"] == "running", timeout=180)
+        assert start["rounds"] == 0 and not start["training"], start  # nothing to learn from yet
+        assert console.post("/api/radar", {"enabled": "yes"}).status_code == 422
+        assert console.post("/api/radar", {"enabled": True}).json() == {"enabled": True}
+        try:
+            s = wait_for(console.state, lambda x: x["context_source"] == "radar", timeout=20)
+            seen_training = wait_for(console.state, lambda x: x["training"] or x["rounds"] >= 1, timeout=120)
+            # the round ran here, and was seen training (a round takes seconds; states are read every 50 ms)
+            assert seen_training["training"] and seen_training["rounds"] == 0, seen_training
             # control keeps stepping while the round trains (the previous adapter answers)
-            wait_for(
+            stepped = wait_for(
                 console.state,
                 lambda x: x["steps_total"] > seen_training["steps_total"] + 3 or not x["training"],
                 timeout=30,
             )
-        done = wait_for(console.state, lambda x: x["rounds"] >= 1 and not x["training"], timeout=180)
-        assert done["pairs"] >= 6
-        time.sleep(1.0)
-        assert console.state()["rounds"] == 1 and not console.state()["training"]  # max_rounds=1
-        assert (Path(done["run_dir"]) / "adapters" / "round-0001").is_dir()
-    finally:
-        console.post("/api/radar", {"enabled": False})
-    # an instruction turns the relay off and takes over
-    console.post("/api/radar", {"enabled": True})
-    # (a text the radar never sends: a radar step with the same text would pass the wait below)
-    text = "Operator: calm air here for the next minute."
-    console.post("/api/instruction", {"text": text})
-    s = wait_for(console.state, lambda x: x["context"] == text, timeout=20)
-    assert s["radar_enabled"] is False and s["context_source"] == "operator"
+            assert stepped["training"], "the round ended before control took 4 steps"
+            done = wait_for(console.state, lambda x: x["rounds"] >= 1 and not x["training"], timeout=180)
+            assert done["pairs"] >= threshold
+            time.sleep(1.0)
+            assert console.state()["rounds"] == 1 and not console.state()["training"]  # max_rounds=1
+            assert (Path(done["run_dir"]) / "adapters" / "round-0001").is_dir()
+        finally:
+            console.post("/api/radar", {"enabled": False})
+        # an instruction turns the relay off and takes over
+        console.post("/api/radar", {"enabled": True})
+        # (a text the radar never sends: a radar step with the same text would pass the wait below)
+        text = "Operator: calm air here for the next minute."
+        console.post("/api/instruction", {"text": text})
+        s = wait_for(console.state, lambda x: x["context"] == text, timeout=20)
+        assert s["radar_enabled"] is False and s["context_source"] == "operator"
 
 
 @pytest.mark.model
