@@ -233,7 +233,6 @@ def test_a_torn_last_line_of_the_seen_file_is_dropped_with_a_warning(tmp_path, m
 
 
 @pytest.mark.model
-@pytest.mark.slow
 def test_sigkill_mid_run_loses_no_reported_pair(tmp_path) -> None:  # type: ignore[no-untyped-def]
     """A child process runs the loop and prints the store size after each acknowledged batch; it
     is killed with SIGKILL while a (background) DPO round trains; reopening the run_dir finds every
@@ -377,6 +376,7 @@ class _HorizonController:
 
 
 @pytest.mark.model
+@pytest.mark.slow
 def test_the_docs_example_runs(tmp_path) -> None:  # type: ignore[no-untyped-def]
     doc = (DOCS / "loop.md").read_text()
     code = doc.split("```python\n", 1)[1].split("```", 1)[0]

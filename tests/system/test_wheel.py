@@ -12,7 +12,7 @@ import pytest
 
 from tests.helpers.paths import ROOT
 
-pytestmark = pytest.mark.wheel
+pytestmark = [pytest.mark.wheel, pytest.mark.slow]  # maturin builds the wheel when dist/ has none (minutes)
 
 
 def _wheel(tmp_path: Path) -> Path:
