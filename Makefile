@@ -76,7 +76,7 @@ test: lint rust-test browser server
 	$(PY) -m pytest -q
 
 # The static checks, cargo test and the tests without a marker: no language model, no llama-cpp
-# server, no browser, no wheel build, nothing slow (markers in pyproject.toml; about 1.5 min of CPU
+# server, no browser, no wheel build, nothing slow (markers in pyproject.toml; the pytest part is ~70 s of CPU
 # here). Installs neither the browser nor the server.
 FAST_TESTS := not model and not server and not browser and not wheel and not slow
 
