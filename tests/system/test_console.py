@@ -6,6 +6,7 @@ References are independent of the console: the classic shadow robot against the 
 L2D itself (loop paused, so no step runs meanwhile).
 """
 
+# ruff: noqa: E402
 from __future__ import annotations
 
 import argparse
@@ -19,8 +20,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-pytest.importorskip("starlette")
-pytest.importorskip("httpx")
+from tests.helpers.deps import require
+
+# the console's web stack, checked before its imports (hence ruff: noqa: E402 above)
+require("starlette")
+require("httpx")  # TestClient's transport
 
 from starlette.testclient import TestClient
 
@@ -159,6 +163,7 @@ def test_default_run_dir_is_in_the_user_data_directory(monkeypatch: pytest.Monke
     assert "$INSTRUCTMPC_DATA/console-run" in sub.format_help() and "$XDG_DATA_HOME" in sub.format_help()
 
 
+@pytest.mark.model
 def test_state_has_the_documented_fields_and_advances(console: Console) -> None:
     s = console.state()
     documented = "t scenarios probabilities context cost classic_cost pairs rounds training position"
@@ -173,6 +178,7 @@ def test_state_has_the_documented_fields_and_advances(console: Console) -> None:
     assert later["steps_total"] > s["steps_total"]
 
 
+@pytest.mark.model
 def test_finished_episode_costs_match_independent_rollouts(console: Console) -> None:
     ep0 = console.state()["episodes"][0]
     assert ep0["episode"] == 0 and ep0["seed"] == [SEED, 0]
@@ -191,6 +197,7 @@ def test_finished_episode_costs_match_independent_rollouts(console: Console) -> 
     assert ep0["cost"] == pytest.approx(reference_cost(ep.w, w_hat), rel=1e-6, abs=1e-3)
 
 
+@pytest.mark.model
 def test_shadow_trail_is_the_classic_rollout_of_the_current_episode(console: Console) -> None:
     s = console.pause()
     try:
@@ -203,6 +210,7 @@ def test_shadow_trail_is_the_classic_rollout_of_the_current_episode(console: Con
         console.resume()
 
 
+@pytest.mark.model
 def test_instruction_becomes_the_context_from_the_next_step(console: Console) -> None:
     text = "Weather radar: a strong gust from the west arrives now."
     before = console.pause()
@@ -230,6 +238,7 @@ def test_instruction_becomes_the_context_from_the_next_step(console: Console) ->
         console.resume()
 
 
+@pytest.mark.model
 def test_a_newer_instruction_supersedes_a_pending_one(console: Console) -> None:
     console.pause()
     try:
@@ -244,6 +253,7 @@ def test_a_newer_instruction_supersedes_a_pending_one(console: Console) -> None:
     assert status[a["id"]] == "superseded" and status[b["id"]] == "applied"
 
 
+@pytest.mark.model
 def test_instruction_limits_and_bad_payloads(console: Console) -> None:
     limit = MAX_INSTRUCTION_CHARS
     assert limit == 500 and console.state()["limits"]["max_instruction_chars"] == limit
@@ -267,6 +277,7 @@ def test_instruction_limits_and_bad_payloads(console: Console) -> None:
     assert c.post("/api/instruction", content=big, headers={"content-type": "application/json"}).status_code == 413
 
 
+@pytest.mark.model
 def test_rate_control(console: Console) -> None:
     lo, hi = console.state()["limits"]["min_rate"], console.state()["limits"]["max_rate"]
     for bad in (0, lo / 2, hi * 2, "fast", True, None):
@@ -285,6 +296,7 @@ def test_rate_control(console: Console) -> None:
     wait_for(console.state, lambda s: s["steps_total"] > n1 + 10, timeout=20)
 
 
+@pytest.mark.model
 def test_event_stream_sends_state_then_steps_and_disconnects_cleanly(console: Console) -> None:
     broadcaster = console.app.state.broadcaster
     for _ in range(3):  # clients that read a little and vanish
@@ -307,6 +319,7 @@ def test_event_stream_sends_state_then_steps_and_disconnects_cleanly(console: Co
     wait_for(console.state, lambda s: s["steps_total"] > n + 5, timeout=20)  # the loop kept running
 
 
+@pytest.mark.model
 def test_stream_limit_returns_503(console: Console) -> None:
     limit = console.app.state.broadcaster.max_subscribers
     with contextlib.ExitStack() as stack:
@@ -317,6 +330,7 @@ def test_stream_limit_returns_503(console: Console) -> None:
         assert extra.status_code == 503
 
 
+@pytest.mark.model
 def test_flood_is_limited_and_does_not_stop_the_loop(console: Console) -> None:
     flooder = TestClient(console.app, base_url=BASE, client=("127.0.0.9", 40000))  # its own bucket
     n0 = console.state()["steps_total"]
@@ -331,6 +345,7 @@ def test_flood_is_limited_and_does_not_stop_the_loop(console: Console) -> None:
     assert console.post("/api/rate", {"steps_per_second": 50.0}).status_code == 200  # other clients unaffected
 
 
+@pytest.mark.model
 def test_page_and_assets_are_local_and_locked_down(console: Console) -> None:
     r = console.client.get("/")
     assert r.status_code == 200 and 'id="plant-canvas"' in r.text and 'id="bars"' in r.text
@@ -349,35 +364,52 @@ def test_page_and_assets_are_local_and_locked_down(console: Console) -> None:
     assert console.client.get("/api/state", headers={"host": "evil.example"}).status_code == 400
 
 
-def test_learning_state_and_control_during_a_background_round(console: Console) -> None:
-    assert console.post("/api/radar", {"enabled": "yes"}).status_code == 422
-    assert console.post("/api/radar", {"enabled": True}).json() == {"enabled": True}
-    try:
-        s = wait_for(console.state, lambda x: x["context_source"] == "radar", timeout=20)
-        seen_training = wait_for(console.state, lambda x: x["training"] or x["rounds"] >= 1, timeout=120)
-        if seen_training["training"]:
+@pytest.mark.model
+def test_learning_state_and_control_during_a_background_round(tmp_path: Path) -> None:
+    """A console of its own, so that its one DPO round runs during this test (the module's
+    console has rounds of its own, which could all be over by now): the operator's initial
+    context alone gives fewer pairs than the threshold, the radar relay's reports reach it."""
+    threshold = 6
+    cfg = ConsoleConfig(
+        run_dir=str(tmp_path), steps_per_second=50.0, seed=SEED, T=T, threshold=threshold, max_subscribers=4,
+        dpo=DpoSettings(max_steps=2, batch_size=4), max_rounds=1, history_episodes=100,
+    )  # fmt: skip
+    app = create_app(cfg)
+    with TestClient(app, base_url=BASE) as client:
+        console = Console(client, app)
+        start = wait_for(console.state, lambda s: s["status"] == "running", timeout=180)
+        assert start["rounds"] == 0 and not start["training"], start  # nothing to learn from yet
+        assert console.post("/api/radar", {"enabled": "yes"}).status_code == 422
+        assert console.post("/api/radar", {"enabled": True}).json() == {"enabled": True}
+        try:
+            s = wait_for(console.state, lambda x: x["context_source"] == "radar", timeout=20)
+            seen_training = wait_for(console.state, lambda x: x["training"] or x["rounds"] >= 1, timeout=120)
+            # the round ran here, and was seen training (a round takes seconds; states are read every 50 ms)
+            assert seen_training["training"] and seen_training["rounds"] == 0, seen_training
             # control keeps stepping while the round trains (the previous adapter answers)
-            wait_for(
+            stepped = wait_for(
                 console.state,
                 lambda x: x["steps_total"] > seen_training["steps_total"] + 3 or not x["training"],
                 timeout=30,
             )
-        done = wait_for(console.state, lambda x: x["rounds"] >= 1 and not x["training"], timeout=180)
-        assert done["pairs"] >= 6
-        time.sleep(1.0)
-        assert console.state()["rounds"] == 1 and not console.state()["training"]  # max_rounds=1
-        assert (Path(done["run_dir"]) / "adapters" / "round-0001").is_dir()
-    finally:
-        console.post("/api/radar", {"enabled": False})
-    # an instruction turns the relay off and takes over
-    console.post("/api/radar", {"enabled": True})
-    # (a text the radar never sends: a radar step with the same text would pass the wait below)
-    text = "Operator: calm air here for the next minute."
-    console.post("/api/instruction", {"text": text})
-    s = wait_for(console.state, lambda x: x["context"] == text, timeout=20)
-    assert s["radar_enabled"] is False and s["context_source"] == "operator"
+            assert stepped["training"], "the round ended before control took 4 steps"
+            done = wait_for(console.state, lambda x: x["rounds"] >= 1 and not x["training"], timeout=180)
+            assert done["pairs"] >= threshold
+            time.sleep(1.0)
+            assert console.state()["rounds"] == 1 and not console.state()["training"]  # max_rounds=1
+            assert (Path(done["run_dir"]) / "adapters" / "round-0001").is_dir()
+        finally:
+            console.post("/api/radar", {"enabled": False})
+        # an instruction turns the relay off and takes over
+        console.post("/api/radar", {"enabled": True})
+        # (a text the radar never sends: a radar step with the same text would pass the wait below)
+        text = "Operator: calm air here for the next minute."
+        console.post("/api/instruction", {"text": text})
+        s = wait_for(console.state, lambda x: x["context"] == text, timeout=20)
+        assert s["radar_enabled"] is False and s["context_source"] == "operator"
 
 
+@pytest.mark.model
 def test_stop_leaves_a_consistent_run_dir_and_reopening_resumes(tmp_path: Path) -> None:
     cfg = ConsoleConfig(
         run_dir=str(tmp_path), steps_per_second=50.0, seed=11, T=T, threshold=10_000, history_episodes=100
