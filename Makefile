@@ -95,12 +95,13 @@ browser:
 # Every benchmark; each writes what it prints to results/bench/ (with the date, commit and load
 # average), which docs/performance.md quotes.
 BENCH_OUT := results/bench
-bench: build
+bench: build server
 	@mkdir -p $(BENCH_OUT)
 	$(PY) scripts/bench_header.py > $(BENCH_OUT)/header.txt
 	cargo bench --bench core 2>&1 | grep -E '^[a-z_0-9]+ +time:|^[a-z_0-9]+$$|time:' | tee $(BENCH_OUT)/core.txt
 	$(PY) benches/compare.py | tee $(BENCH_OUT)/compare.txt
-	$(PY) benches/l2d_bench.py | tee $(BENCH_OUT)/l2d.json
+	$(PY) benches/l2d_bench.py --threads 1 | tee $(BENCH_OUT)/l2d.json
+	$(PY) -m instructmpc serve-model --bench 64 --threads 1 | tee $(BENCH_OUT)/served.json
 
 clean:
 	rm -rf dist target $(VENV)
