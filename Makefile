@@ -67,7 +67,8 @@ lint: build
 	$(PY) -m mypy.stubtest instructmpc._core
 	$(PY) scripts/sync_core_stub_docs.py --check
 	PYTHONPATH=python $(VENV)/bin/lint-imports --no-cache
-	$(VENV)/bin/symilar -d 8 --ignore-comments --ignore-docstrings --ignore-imports $$(git ls-files 'python/instructmpc/*.py') | tail -n 1 | grep -q ' duplicates=0 ' || { $(VENV)/bin/symilar -d 8 --ignore-comments --ignore-docstrings --ignore-imports $$(git ls-files 'python/instructmpc/*.py'); exit 1; }
+	@out=$$($(VENV)/bin/symilar -d 8 --ignore-comments --ignore-docstrings --ignore-imports $$(git ls-files 'python/instructmpc/*.py')); \
+	  grep -q 'TOTAL lines=[0-9]* duplicates=0 ' <<<"$$out" || { echo "$$out"; echo 'repeated code (pylint symilar, 8 lines)'; exit 1; }
 	cargo fmt --all --check
 	cargo clippy -p mpc-core --all-targets --features python -- -D warnings
 
