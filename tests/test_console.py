@@ -207,7 +207,7 @@ def test_instruction_becomes_the_context_from_the_next_step(console: Console) ->
     text = "Weather radar: a strong gust from the west arrives now."
     before = console.pause()
     try:
-        r = console.post("/api/instruction", {"text": text})
+        r = console.post("/api/instruction", {"text": text, "steps": 5000})  # outlasts the checks below
         assert r.status_code == 202
         entry = r.json()["entry"]
         assert entry["text"] == text and entry["status"] == "pending" and entry["received_step"] == before["t"]
@@ -241,7 +241,7 @@ def test_a_newer_instruction_supersedes_a_pending_one(console: Console) -> None:
         console.resume()
     s = wait_for(console.state, lambda x: x["context"] == b["text"], timeout=20)
     status = {h["id"]: h["status"] for h in s["history"]}
-    assert status[a["id"]] == "superseded" and status[b["id"]] == "applied"
+    assert status[a["id"]] == "superseded" and status[b["id"]] in ("applied", "expired")  # b: 10 steps
 
 
 def test_instruction_limits_and_bad_payloads(console: Console) -> None:
@@ -369,13 +369,15 @@ def test_learning_state_and_control_during_a_background_round(console: Console) 
         assert (Path(done["run_dir"]) / "adapters" / "round-0001").is_dir()
     finally:
         console.post("/api/radar", {"enabled": False})
-    # an instruction turns the relay off and takes over
+    # an instruction takes over from the relay for its steps, then the relay comes back
     console.post("/api/radar", {"enabled": True})
     # (a text the radar never sends: a radar step with the same text would pass the wait below)
     text = "Operator: calm air here for the next minute."
-    console.post("/api/instruction", {"text": text})
+    console.post("/api/instruction", {"text": text, "steps": 4})
     s = wait_for(console.state, lambda x: x["context"] == text, timeout=20)
-    assert s["radar_enabled"] is False and s["context_source"] == "operator"
+    assert s["radar_enabled"] is True and s["context_source"] == "operator"
+    wait_for(console.state, lambda x: x["context_source"] == "radar" and x["instruction"] is None, timeout=20)
+    console.post("/api/radar", {"enabled": False})
 
 
 def test_stop_leaves_a_consistent_run_dir_and_reopening_resumes(tmp_path: Path) -> None:
@@ -388,7 +390,7 @@ def test_stop_leaves_a_consistent_run_dir_and_reopening_resumes(tmp_path: Path) 
     with TestClient(app, base_url=BASE) as c:
         get = lambda: c.get("/api/state").json()  # noqa: E731
         wait_for(get, lambda s: s["status"] == "running" and len(s["episodes"]) >= 1, timeout=180)
-        assert c.post("/api/instruction", json={"text": text}).status_code == 202
+        assert c.post("/api/instruction", json={"text": text, "steps": 5000}).status_code == 202
         wait_for(get, lambda s: s["context"] == text and s["t"] >= 5, timeout=20)
         c.post("/api/pause", json={"paused": True})
         time.sleep(0.3)
@@ -413,4 +415,5 @@ def test_stop_leaves_a_consistent_run_dir_and_reopening_resumes(tmp_path: Path) 
         assert s["pending"]["text"] == waiting  # the instruction that was waiting applies first
         c2.post("/api/pause", json={"paused": False})
         s = wait_for(lambda: c2.get("/api/state").json(), lambda x: x["context"] == waiting, timeout=20)
-        assert s["history"][-1]["status"] == "applied" and s["history"][-1]["applied_step"] == 0
+        last = s["history"][-1]
+        assert last["status"] in ("applied", "expired") and last["applied_step"] == 0  # expired: its 10 steps ran

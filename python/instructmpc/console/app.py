@@ -4,10 +4,13 @@ Routes:
     ``GET /``                  the page (``static/index.html``; its JS and CSS under ``/static``)
     ``GET /api/state``         the full state (see :meth:`ConsoleDriver.state`)
     ``GET /api/events``        server-sent events: ``state`` (full, on connect), ``step``,
-                               ``episode``, ``instruction``, ``applied``, ``controls``, ``status``,
-                               ``resync``
-    ``POST /api/instruction``  ``{"text": str}`` -> 202 and the history entry; 413 when the text
-                               is over the limit (500 characters by default), 422 when blank
+                               ``episode``, ``instruction``, ``applied``, ``ended``,
+                               ``controls``, ``status``, ``resync``
+    ``POST /api/instruction``  ``{"text": str, "steps": int (optional)}`` -> 202 and the history
+                               entry; it applies for ``steps`` steps (default: the horizon k);
+                               413 when the text is over the limit (500 characters by
+                               default), 422 when blank or ``steps`` is not an int in
+                               ``1..max_instruction_steps``
     ``POST /api/rate``         ``{"steps_per_second": float}``
     ``POST /api/pause``        ``{"paused": bool}``
     ``POST /api/radar``        ``{"enabled": bool}``: relay the generated weather reports
@@ -146,13 +149,19 @@ def _limit_rate(request: Request) -> None:
         )
 
 
-async def _posted(request: Request, name: str) -> Any:
-    """Field ``name`` of a POST's JSON body, after the rate limit (every POST is limited)."""
+async def _posted_body(request: Request, required: str) -> dict[str, Any]:
+    """A POST's JSON body with field ``required`` in it, after the rate limit (every POST is
+    limited)."""
     _limit_rate(request)
     data = await _json_body(request)
-    if name not in data:
-        raise _Refused(422, f"missing field `{name}`", argument=name)
-    return data[name]
+    if required not in data:
+        raise _Refused(422, f"missing field `{required}`", argument=required)
+    return data
+
+
+async def _posted(request: Request, name: str) -> Any:
+    """Field ``name`` of a POST's JSON body (see :func:`_posted_body`)."""
+    return (await _posted_body(request, name))[name]
 
 
 def _driver(request: Request) -> ConsoleDriver:
@@ -178,11 +187,12 @@ async def health(request: Request) -> Response:
 
 
 async def instruction(request: Request) -> Response:
-    """``POST /api/instruction``: queue an instruction (202 and its history entry)."""
-    entry = _driver(request).submit_instruction(await _posted(request, "text"))
-    return JSONResponse(
-        {"accepted": True, "entry": entry, "applies_from_step": entry["received_step"] + 1}, status_code=202
-    )
+    """``POST /api/instruction``: queue an instruction, optionally for ``steps`` steps (202 and
+    its history entry)."""
+    data = await _posted_body(request, "text")
+    entry = _driver(request).submit_instruction(data["text"], data.get("steps"))
+    answer = {"accepted": True, "entry": entry, "applies_from_step": entry["received_step"] + 1}
+    return JSONResponse({**answer, "applies_for_steps": entry["steps"]}, status_code=202)
 
 
 async def rate(request: Request) -> Response:

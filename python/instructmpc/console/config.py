@@ -18,6 +18,7 @@ __all__ = [
     "DATA_ENV",
     "DEFAULT_RUN_DIR_RULE",
     "MAX_INSTRUCTION_CHARS",
+    "MAX_INSTRUCTION_STEPS",
     "ConsoleConfig",
     "default_run_dir",
     "is_loopback",
@@ -26,6 +27,9 @@ __all__ = [
 #: Longest instruction accepted by ``POST /api/instruction`` (characters, before sanitizing).
 #: Longer ones get HTTP 413; the page's text box enforces the same limit.
 MAX_INSTRUCTION_CHARS = 500
+#: Most steps one instruction may apply for (``steps`` of ``POST /api/instruction``): an hour at
+#: the default 4 steps/s. Larger counts get HTTP 422.
+MAX_INSTRUCTION_STEPS = 14_400
 #: Plants the console can drive.
 APPS: tuple[str, ...] = ("robot",)
 #: Environment variable naming instructmpc's user data directory (the console's default run
@@ -93,6 +97,8 @@ class ConsoleConfig:
         max_rounds: stop fine-tuning after this many DPO rounds (``None``: a round every
             ``threshold`` new pairs for as long as the console runs).
         max_instruction_chars: instruction length limit (characters).
+        max_instruction_steps: most steps one instruction may apply for (``steps`` of
+            ``POST /api/instruction``; the default is ``horizon``).
         instruction_rate: sustained POST requests per second allowed per client address.
         instruction_burst: POST requests a client may send at once before being limited.
         max_subscribers: simultaneous event streams (``GET /api/events``).
@@ -118,6 +124,7 @@ class ConsoleConfig:
     dpo: DpoSettings = field(default_factory=DpoSettings)
     max_rounds: int | None = None
     max_instruction_chars: int = MAX_INSTRUCTION_CHARS
+    max_instruction_steps: int = MAX_INSTRUCTION_STEPS
     instruction_rate: float = 5.0
     instruction_burst: int = 20
     max_subscribers: int = 16
@@ -140,12 +147,17 @@ class ConsoleConfig:
             "horizon",
             "T",
             "max_instruction_chars",
+            "max_instruction_steps",
             "instruction_burst",
             "max_subscribers",
             "history_size",
             "history_episodes",
         ):
             check_int(name, getattr(self, name))
+        if self.horizon > self.max_instruction_steps:  # the default count must be a valid one
+            raise InvalidArgumentError(
+                "max_instruction_steps", f"must be >= horizon = {self.horizon}, got {self.max_instruction_steps}"
+            )
         if self.horizon > self.T:
             raise InvalidArgumentError("horizon", f"must be <= T = {self.T}, got {self.horizon}")
         # the scenario library is estimated from windows w_{t..t+k-1} of history episodes, so

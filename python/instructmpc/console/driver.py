@@ -2,9 +2,10 @@
 
 Each step ``t`` of an episode (``T`` steps, disturbances drawn with seed ``[seed, episode]``):
 
-1. the context in force is the operator's latest instruction (or, with the radar relay on, the
-   app's scripted report of step ``t``); an instruction received during step ``t - 1``
-   applies from step ``t`` on;
+1. the context in force is the operator's instruction while it lasts (an instruction received
+   during step ``t - 1`` applies from step ``t`` on, for its ``steps``, default the horizon k),
+   else the feed: with the radar relay on, the app's scripted report of step ``t``, otherwise
+   the app's initial context ("no reports");
 2. ``u = loop.act(x, context)`` (``im.InstructMPC``: L2D -> forecast -> MPC), then both the
    loop's plant and its classic-MPC shadow advance under the same ``w_t``
    (:class:`~.simulation.ShadowedPlant`); then ``loop.observe(w_t)``.
@@ -29,7 +30,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from ..errors import InstructionTooLongError, check_bool, check_real
+from ..errors import InstructionTooLongError, check_bool, check_int, check_real
 from .apps import ConsoleApp, make_app
 from .config import ConsoleConfig
 from .history import InstructionHistory, clean_instruction
@@ -181,7 +182,7 @@ class ConsoleDriver:
         saved = load_console(self.run_dir)
         with self._lock:
             if saved is not None:
-                live.restore(saved)
+                live.restore(saved, cfg.horizon)
             if live.seed is None:
                 live.seed = int.from_bytes(os.urandom(4), "little")
         library = app.scenario_library(cfg.history_episodes)
@@ -217,26 +218,32 @@ class ConsoleDriver:
         save_console(self.run_dir, saved)
 
     # -- requests from the web app (any thread) ---------------------------------------------
-    def submit_instruction(self, text: Any) -> dict[str, Any]:
-        """Queues an operator instruction; it becomes the context from the next step on.
+    def submit_instruction(self, text: Any, steps: Any = None) -> dict[str, Any]:
+        """Queues an operator instruction; it becomes the context from the next step on, for
+        ``steps`` steps, and then the feed's context (radar relay or initial) returns.
 
         Args:
             text: the instruction (at most ``config.max_instruction_chars`` characters).
+            steps: how many steps it applies for, ``1..config.max_instruction_steps``; ``None``
+                is the horizon k (what the forecast of one step covers).
 
         Returns:
             the history entry (``id``, ``text`` as the model will see it, ``received_step``,
-            ``episode``).
+            ``steps``, ``episode``).
 
         Raises:
-            InvalidArgumentError: ``text`` is not a string or is blank.
+            InvalidArgumentError: ``text`` is not a string or is blank, or ``steps`` is not an
+                int in range.
             InstructionTooLongError: ``text`` is over the limit.
         """
         clean = clean_instruction(text, self.config.max_instruction_chars)
+        count = check_int("steps", steps, maximum=self.config.max_instruction_steps, allow_none=True)
+        count = self.config.horizon if count is None else count
         live = self._live
         with self._lock:
             s = live.plant
-            entry = live.history.add(clean, s.episode.index if s is not None else None, s.t if s is not None else 0)
-            live.radar = False  # the operator speaks: the radar relay yields to them
+            episode, step = (s.episode.index, s.t) if s is not None else (None, 0)
+            entry = live.history.add(clean, episode, step, count)
             event = {"type": "instruction", "entry": dict(entry)}
         self.publish(event)
         return dict(entry)
@@ -266,7 +273,8 @@ class ConsoleDriver:
 
     def set_radar(self, enabled: Any) -> bool:
         """Turns the radar relay on or off: while on, each step's scripted report (the
-        experiment's generated context) becomes the context; an instruction turns it off."""
+        experiment's generated context) is the feed, the context whenever no operator
+        instruction is in force."""
         enabled = check_bool("enabled", enabled)
         with self._lock:
             self._live.radar = enabled
@@ -345,15 +353,14 @@ class ConsoleDriver:
         assert loop is not None and plant is not None and live.plant is not None
         s = live.plant
         ep, t = s.episode, s.t
-        applied: dict[str, Any] | None = None
         with self._lock:
-            context, source = live.context, live.context_source
-            if live.radar:
+            instruction, new = live.history.for_next_step()
+            if instruction is not None:
+                context, source = str(instruction["text"]), "operator"
+            elif live.radar:
                 context, source = ep.reports[t], "radar"
-            else:
-                applied = live.history.take_pending()
-                if applied is not None:
-                    context, source = applied["text"], "operator"
+            else:  # no instruction in force, no relay: the feed says nothing
+                context, source = self.app.initial_context, "initial"
         u = np.asarray(loop.act(s.x, context), dtype=np.float64)
         fc = loop.last_forecast
         p = np.asarray(fc.probabilities, dtype=np.float64)
@@ -364,16 +371,21 @@ class ConsoleDriver:
         learning = self._learning_state()
         with self._lock:
             # the context in force changes together with the probabilities it produced
+            finished = live.history.step_done(instruction, new, t, ep.index)
             live.context, live.context_source = context, source
-            if applied is not None:
-                InstructionHistory.mark_applied(applied, t, ep.index)
+            live.context_steps_left = int(instruction["steps_left"]) if instruction is not None else None
+            applied = dict(instruction) if new and instruction is not None else None
+            ended_entries = [dict(h) for h in finished]
             live.plant = nxt
             live.steps_total += 1
             live.probabilities = [round(float(v), 6) for v in p]
             live.learning = learning
             event = {"type": "step", **step_view(live, self.app)}
+        for h in ended_entries:  # (a new one with steps=1 ends at once: its `applied` event says so)
+            if applied is None or h["id"] != applied["id"]:
+                self.publish({"type": "ended", "entry": h})
         if applied is not None:
-            self.publish({"type": "applied", "entry": dict(applied)})
+            self.publish({"type": "applied", "entry": applied})
         self.publish(event)
         if ended:
             loop.end_episode()
@@ -389,5 +401,5 @@ class ConsoleDriver:
                 live.learning = self._learning_state()
             self._save()
             self._new_episode()
-        elif applied is not None:
-            self._save()  # an instruction took effect: keep the history durable
+        elif applied is not None or ended_entries:
+            self._save()  # an instruction took effect or ended: keep the history durable

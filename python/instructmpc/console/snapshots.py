@@ -42,6 +42,9 @@ class LiveState:
         paused: whether stepping is paused.
         radar: whether the radar relay is on.
         context_source: ``initial``, ``operator`` or ``radar``.
+        context_steps_left: for an operator instruction, the steps it still applies for after
+            the last one (0: that was its last; the feed's context comes back); ``None`` for the
+            feed (radar relay or the initial context).
         names: the scenario names, in library order (known once the model is loaded).
         probabilities: ``p(s | c)`` at the last step.
         learning: ``pairs``, ``rounds``, ``training`` of the loop at the last step.
@@ -62,6 +65,7 @@ class LiveState:
     paused: bool = False
     radar: bool = False
     context_source: str = "initial"
+    context_steps_left: int | None = None
     names: tuple[str, ...] = ()
     probabilities: list[float] = field(default_factory=list)
     learning: dict[str, Any] = field(default_factory=_idle_learning)
@@ -73,16 +77,21 @@ class LiveState:
     step_ms: float = 0.0
     plant: PlantState | None = None
 
-    def restore(self, saved: SavedConsole) -> None:
+    def restore(self, saved: SavedConsole, default_steps: int) -> None:
         """Takes back a previous session's ``console.json`` (a seed given in the config wins over
-        the saved one)."""
+        the saved one); the instruction in force then is in force again for its steps left.
+
+        Args:
+            default_steps: steps of a pending instruction saved without a count.
+        """
         if self.seed is None:
             self.seed = saved.seed
         self.next_episode = saved.next_episode
         self.episodes.extend(saved.episodes)
-        context = self.history.restore(saved.history)
-        if context is not None:
-            self.context, self.context_source = context, "operator"
+        active = self.history.restore(saved.history, default_steps)
+        if active is not None:
+            self.context, self.context_source = str(active["text"]), "operator"
+            self.context_steps_left = int(active["steps_left"])
 
     def saved(self) -> SavedConsole:
         """What ``console.json`` keeps of this state."""
@@ -112,6 +121,7 @@ def step_view(live: LiveState, app: ConsoleApp) -> dict[str, Any]:
         "gust": ep is not None and (t - 1) in ep.marked_steps,
         "context": live.context,
         "context_source": live.context_source,
+        "context_steps_left": live.context_steps_left,
         "radar": ep.reports[t] if ep is not None and t < len(ep.reports) else None,
         "radar_enabled": live.radar,
         "cost": round(s.cost, 6) if s is not None else 0.0,
@@ -134,6 +144,7 @@ def full_view(live: LiveState, app: ConsoleApp, config: ConsoleConfig, run_dir: 
     out["training"] = training
     s = live.plant
     pending = live.history.pending
+    active = live.history.active
     out.update(
         {
             "scenarios": list(live.names),
@@ -144,12 +155,15 @@ def full_view(live: LiveState, app: ConsoleApp, config: ConsoleConfig, run_dir: 
             "gust_steps": sorted(s.episode.marked_steps) if s is not None else [],
             "history": live.history.entries(),
             "pending": dict(pending) if pending is not None else None,
+            "instruction": dict(active) if active is not None else None,
             "episodes": list(live.episodes),
             "threshold": config.threshold,
             "seed": live.seed,
             "run_dir": run_dir,
             "limits": {
                 "max_instruction_chars": config.max_instruction_chars,
+                "instruction_steps": config.horizon,
+                "max_instruction_steps": config.max_instruction_steps,
                 "min_rate": config.min_rate,
                 "max_rate": config.max_rate,
             },

@@ -8,6 +8,7 @@
   let S = null;            // the full state, kept current by the event stream
   let barRows = [];        // one {name, fill, val} per scenario
   let fetching = null;
+  let stepsTouched = false; // the operator's own steps count stays; otherwise it follows the default
   const MIN_VIEW = 2.6;    // half-width of the plotted square (m); grows to keep both robots in view
   const PUSH_SCALE = 0.11; // arrow length (m) per unit of velocity push
 
@@ -41,11 +42,14 @@
     renderHistory();
   }
 
-  function onApplied(ev) {
+  // an entry changed: took effect (`applied`) or stopped being in force (`ended`: expired or replaced)
+  function onEntry(ev) {
     if (!S) return;
     const i = S.history.findIndex((h) => h.id === ev.entry.id);
     if (i >= 0) S.history[i] = ev.entry; else S.history.push(ev.entry);
     if (S.pending && S.pending.id === ev.entry.id) S.pending = null;
+    if (ev.entry.status === "applied") S.instruction = ev.entry;
+    else if (S.instruction && S.instruction.id === ev.entry.id) S.instruction = null;
     renderHistory();
   }
 
@@ -60,6 +64,9 @@
     $("threshold").textContent = S.threshold;
     $("limit").textContent = S.limits.max_instruction_chars;
     $("instruction").maxLength = S.limits.max_instruction_chars;
+    const steps = $("instruction-steps");
+    steps.max = String(S.limits.max_instruction_steps);
+    if (!stepsTouched) steps.value = String(S.limits.instruction_steps);
     $("foot-run").textContent = `run dir ${S.run_dir} · wind seed ${S.seed}`;
     updateCounter();
     renderStep();
@@ -85,6 +92,13 @@
     const src = $("context-source");
     src.dataset.source = S.context_source;
     src.textContent = S.context_source;
+    // how long the context lasts: an instruction counts its steps down, the feed has none
+    const left = S.context_steps_left;
+    const cs = $("context-steps");
+    cs.dataset.left = left === null || left === undefined ? "" : String(left);
+    if (S.context_source !== "operator") cs.textContent = "feed";
+    else if (left > 0) cs.textContent = `${left} more step${left === 1 ? "" : "s"}`;
+    else cs.textContent = "last step; the feed returns";
 
     renderBars();
     $("cost").textContent = fmt(S.cost);
@@ -154,7 +168,7 @@
       const when = h.applied_step !== null && h.applied_step !== undefined
         ? `#${h.id} · ep ${h.applied_episode ?? h.episode} · from step ${h.applied_step} · `
         : `#${h.id} · ep ${h.episode} · sent at step ${h.received_step} · `;
-      meta.append(document.createTextNode(when));
+      meta.append(document.createTextNode(`${when}for ${h.steps ?? "?"} step${h.steps === 1 ? "" : "s"} · `));
       const st = document.createElement("span");
       st.className = `st-${h.status}`;
       st.textContent = h.status;
@@ -287,6 +301,7 @@
     c.classList.toggle("full", box.value.length >= limit);
   }
 
+  $("instruction-steps").addEventListener("input", () => { stepsTouched = true; });
   $("instruction").addEventListener("input", updateCounter);
   $("instruction").addEventListener("keydown", (e) => {
     if (e.key === "Enter" && !e.shiftKey) { e.preventDefault(); $("instruction-form").requestSubmit(); }
@@ -296,12 +311,14 @@
     const box = $("instruction");
     const text = box.value;
     if (!text.trim()) { feedback("type an instruction first", "bad"); return; }
+    const steps = Number($("instruction-steps").value);
+    if (!Number.isInteger(steps) || steps < 1) { feedback("steps must be a whole number >= 1", "bad"); return; }
     try {
-      const r = await post("/api/instruction", { text });
+      const r = await post("/api/instruction", { text, steps });
       if (r.ok) {
         box.value = "";
         updateCounter();
-        feedback(`accepted: applies from step ${r.data.applies_from_step}`, "ok");
+        feedback(`accepted: applies from step ${r.data.applies_from_step} for ${r.data.applies_for_steps} steps`, "ok");
       } else {
         feedback(`${r.status}: ${r.data.error || "rejected"}`, "bad");
       }
@@ -347,7 +364,8 @@
     es.addEventListener("state", (m) => { S = JSON.parse(m.data).state; renderAll(); });
     es.addEventListener("step", (m) => onStep(JSON.parse(m.data)));
     es.addEventListener("instruction", (m) => onInstruction(JSON.parse(m.data)));
-    es.addEventListener("applied", (m) => onApplied(JSON.parse(m.data)));
+    es.addEventListener("applied", (m) => onEntry(JSON.parse(m.data)));
+    es.addEventListener("ended", (m) => onEntry(JSON.parse(m.data)));
     es.addEventListener("controls", (m) => {
       if (!S) return;
       const ev = JSON.parse(m.data);
