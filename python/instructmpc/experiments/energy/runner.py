@@ -18,6 +18,10 @@ Language-model rows (one loop episode = one day of 24 hourly steps, horizon 24):
    with the certainty-equivalent controller would form the same pairs and rounds (tested); one
    learning loop instead of two halves the DPO time.
 
+With a served model (``--model http://...``) the learning loop trains a local copy of the
+bundled model (``train_backend``, as the robot runner does): each round's adapter is put on the
+server, or, if the server cannot take it, both loops score locally from then on.
+
 Every finished day is appended to ``<out>/lm_days.jsonl`` (fsync per line); ``resume`` keeps the
 finished days and reopens the loop's run directory (its pairs, rounds and newest adapter).
 """
@@ -137,6 +141,8 @@ class Experiment:
     scenarios: ChronoScenarios = field(init=False)
     plant: RintBattery = field(init=False)
     prices: NDArray[np.float64] = field(init=False)
+    #: the local copy a served model's rounds train (built once, by :meth:`train_backend`)
+    _local_copy: Any = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.scenarios = ChronoScenarios(self.data, self.config)
@@ -261,8 +267,23 @@ class Experiment:
             seed=c.seed,
         )
 
+    def train_backend(self, joint: Any) -> Any:
+        """What a served ``joint``'s DPO rounds train: a local copy of the bundled model (the
+        server must serve the bundled model: ``instructmpc serve-model``), loaded once per
+        experiment; ``None`` for a local model (the rounds train it in place)."""
+        from ...l2d import is_served
+
+        if not is_served(joint.backend):
+            return None
+        if self._local_copy is None:
+            from ...l2d.hf import HFCausalLMBackend
+
+            self._local_copy = HFCausalLMBackend(None)
+        return self._local_copy
+
     def learning_loop(self, joint: Any, run_dir: Path | None, controller: BatteryController) -> Any:
-        """The closed loop that learns (``rounds=None``: a round every ``dpo_threshold`` pairs)."""
+        """The closed loop that learns (``rounds=None``: a round every ``dpo_threshold`` pairs;
+        a served ``joint`` trains :meth:`train_backend`)."""
         from ...loop import InstructMPC
 
         c = self.config
@@ -278,6 +299,7 @@ class Experiment:
             pairs_per_step=c.pairs_per_step,
             balance=c.balance,
             replay=c.replay,
+            train_backend=self.train_backend(joint),
         )
 
     def loop_day(self, loop: Any, day: int, controller: BatteryController, learn: bool) -> DayResult:
