@@ -422,6 +422,8 @@ def _run(args: argparse.Namespace) -> int:
         _require_llama_cpp()
         print(json.dumps(bench(args.bench, threads=args.threads or 2, concurrency=args.concurrency), indent=1))
         return 0
+    if not args.print_command:  # the missing server first: it names the extra to install
+        _require_llama_cpp()
     lora = args.lora
     if lora is not None and Path(lora).is_dir():
         from .l2d.served.gguf_lora import convert_lora_to_gguf
@@ -440,7 +442,6 @@ def _run(args: argparse.Namespace) -> int:
     if args.print_command:
         print(" ".join(_quote(c) for c in cmd))
         return 0
-    _require_llama_cpp()
     return run_foreground(cmd, banner=f"serving {cmd[4]} at {settings.url}", stop_timeout=args.stop_timeout)
 
 

@@ -66,7 +66,12 @@ def serve(config: ConsoleConfig, *, log_level: str = "info") -> int:
 def _run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
+    from ..errors import require_extra
     from ..finetune.dpo import DpoSettings
+
+    # one line naming the missing extra, before a server starts whose driver would fail later
+    for module, extra in (("starlette", "console"), ("uvicorn", "console"), ("torch", "llm")):
+        require_extra(module, extra)
 
     dpo = DpoSettings() if args.dpo_steps is None else replace(DpoSettings(), max_steps=args.dpo_steps)
     # no --run-dir: the config's own default (the user data directory, read from the

@@ -267,6 +267,13 @@ def _write_lm_outputs(out: Path, exp: Experiment, zs: dict[int, Any], cl: dict[i
 
 
 def _run(args: argparse.Namespace) -> int:
+    from ...errors import require_extra
+
+    # the weather record and the PV model (energy extra), the language model unless --no-lm (llm
+    # extra; a served model too: DPO trains a local copy): one line naming a missing extra
+    needs = [("pandas", "energy"), ("pyarrow", "energy"), ("pvlib", "energy"), ("pvanalytics", "energy")]
+    for module, extra in needs if args.no_lm else [*needs, ("torch", "llm")]:
+        require_extra(module, extra)
     config = EnergyConfig(
         days=args.days,
         seed=args.seed,
@@ -305,7 +312,10 @@ def register(subparsers: Any) -> None:
     p.add_argument("--days", type=int, default=500, help="experiment days, in calendar order (default 500)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
-        "--model", default=None, help="local Hugging Face checkpoint or .gguf (default: bundled SmolLM2-135M)"
+        "--model",
+        default=None,
+        help="local Hugging Face checkpoint or .gguf (default: bundled SmolLM2-135M), or a server's URL"
+        " http://HOST:PORT/v1 serving the bundled model (instructmpc serve-model; DPO trains a local copy)",
     )
     p.add_argument("--dpo-threshold", type=int, default=None,
                    help=f"new pairs per DPO round, rounds repeat (default {EnergyConfig.dpo_threshold})")  # fmt: skip
@@ -324,5 +334,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--out", default="results/energy", help="output directory")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
     p.add_argument("--resume", action="store_true", help="continue the (killed) run in --out")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    # one spelling for every command (robot has it too); robot's earlier one is a hidden alias
+    p.add_argument("--quiet", action="store_true", dest="quiet", help="no progress bars and no log lines")
+    p.add_argument("--no-progress", action="store_true", dest="quiet", help=argparse.SUPPRESS)
     p.set_defaults(func=_run)

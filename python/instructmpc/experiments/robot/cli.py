@@ -16,6 +16,11 @@ __all__ = ["register"]
 
 
 def _run(args: argparse.Namespace) -> int:
+    from ...errors import require_extra
+
+    # every mode scores or trains with transformers (a served model too: DPO trains a local
+    # copy): without the llm extra, stop with one line naming it before anything is written
+    require_extra("torch", "llm")
     from .live import run_live
     from .runner import RobotExperiment
 
@@ -36,12 +41,10 @@ def _run(args: argparse.Namespace) -> int:
         raise InvalidArgumentError("overwrite", "--overwrite and --resume exclude each other")
     if args.overwrite and (out / "run").exists():
         shutil.rmtree(out / "run")
-    exp = RobotExperiment(cfg, out, resume=args.resume or args.live, progress=not args.no_progress)
+    exp = RobotExperiment(cfg, out, resume=args.resume or args.live, progress=not args.quiet)
     if args.live:
         run_live(exp, args.step_seconds)
         return 0
-    import torch  # noqa: F401  (fail early with a clear message if the llm extra is missing)
-
     t0 = time.perf_counter()
     summary = exp.run()
     print(
@@ -102,5 +105,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
         help="local Hugging Face checkpoint, .gguf, or a served model's URL "
         "(http://HOST:PORT/v1); default: the bundled SmolLM2-135M",
     )
-    p.add_argument("--no-progress", action="store_true")
+    # one spelling for every command (energy has it too); the earlier one stays as a hidden alias
+    p.add_argument("--quiet", action="store_true", dest="quiet", help="no progress bars")
+    p.add_argument("--no-progress", action="store_true", dest="quiet", help=argparse.SUPPRESS)
     p.set_defaults(func=_run)
