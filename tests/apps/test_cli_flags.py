@@ -50,7 +50,8 @@ ENERGY = ("pandas", "pyarrow", "pvlib", "pvanalytics")
     [
         (["robot", "--quick"], "torch", "llm", ()),
         (["energy", "--days", "2"], "pandas", "energy", ()),
-        (["energy", "--days", "2"], "torch", "llm", ENERGY),
+        (["energy", "--days", "2"], "matplotlib", "plots", ENERGY),
+        (["energy", "--days", "2"], "torch", "llm", (*ENERGY, "matplotlib")),
         (["console", "--port", "0"], "uvicorn", "console", ("starlette",)),
         (["console", "--port", "0"], "torch", "llm", ("starlette", "uvicorn")),
     ],

@@ -269,9 +269,10 @@ def _write_lm_outputs(out: Path, exp: Experiment, zs: dict[int, Any], cl: dict[i
 def _run(args: argparse.Namespace) -> int:
     from ...errors import require_extra
 
-    # the weather record and the PV model (energy extra), the language model unless --no-lm (llm
-    # extra; a served model too: DPO trains a local copy): one line naming a missing extra
-    needs = [("pandas", "energy"), ("pyarrow", "energy"), ("pvlib", "energy"), ("pvanalytics", "energy")]
+    # the weather record and the PV model (energy extra), the figures (plots: written at the end,
+    # so check now), the language model unless --no-lm (llm extra; a served model too: DPO trains
+    # a local copy): one line naming a missing extra, before anything runs
+    needs = [(m, "energy") for m in ("pandas", "pyarrow", "pvlib", "pvanalytics")] + [("matplotlib", "plots")]
     for module, extra in needs if args.no_lm else [*needs, ("torch", "llm")]:
         require_extra(module, extra)
     config = EnergyConfig(
