@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import socket
@@ -131,13 +132,21 @@ def test_console_in_a_real_browser(
         step0 = _get(f"{base}/api/state")["steps_total"]
         _until(lambda: _get(f"{base}/api/state")["steps_total"] > step0 + 3, 20, "the loop to step")
 
-        # a typed instruction becomes the context in force, and the bars move
+        # a typed instruction becomes the context in force for the steps set, and the bars move
         gust = "Weather radar: a strong gust from the west arrives now."
+        steps = browser.find_element(By.ID, "instruction-steps")
+        assert steps.get_attribute("value") == "10"  # the default: the horizon k
+        steps.clear()
+        steps.send_keys("600")  # a minute at 10 steps/s: in force for every check below
         box = browser.find_element(By.ID, "instruction")
         box.send_keys(gust)
         box.send_keys(Keys.ENTER)
         _until(lambda: text_of("#context") == gust, 20, "the instruction as context")
         assert text_of("#context-source") == "operator"
+        left = browser.find_element(By.ID, "context-steps")
+        first = _until(lambda: int(left.get_attribute("data-left") or -1), 10, "steps left shown")
+        assert 500 < first < 600 and re.fullmatch(r"\d+ more steps", text_of("#context-steps"))
+        _until(lambda: 0 < int(left.get_attribute("data-left") or -1) < first, 10, "steps left to count down")
         p1 = _until(
             lambda: (b := bars()) and max(abs(a - c) for a, c in zip(b, p0, strict=True)) > 1e-4 and b,
             20,
