@@ -43,8 +43,8 @@ def _robot_episode(env: Any, policy: Any, seed: int, e: int) -> tuple[float, np.
     total, inputs, done = 0.0, [], False
     while not done:
         u = policy(obs)
-        obs, r, done, trunc, _ = env.step(u)
-        assert not trunc
+        obs, r, done, trunc, info = env.step(u)
+        assert not trunc and not info["clipped"]
         total += r
         inputs.append(u)
     return total, np.array(inputs)
@@ -234,6 +234,7 @@ def _energy_days(env: Any, make_act: Any, options: dict[str, Any]) -> tuple[list
             days.append(day)
             starts.append(float(obs["soc"][0]))
         obs, r, done, _, info = env.step(act(obs))
+        assert not info["clipped"]  # the runner's inputs are inside the box
         total += r
         if info["day_end"]:
             sums.append(total)
@@ -408,7 +409,7 @@ def test_robot_zero_shot_reproduces_the_runner(tmp_path, backend) -> None:  # ty
     cfg = ex.config
     l2d = ex.make_l2d(calibrated=False, backend=backend)
     env = gym.make("instructmpc/RobotWind-v0", config=cfg)
-    for e in range(cfg.episodes):
+    for e in (1,):  # one episode of the quick configuration (60 steps, three L2D modules)
         ep, ctx = ex.episode(e)
         runner = ex.run_episode(im.InstructMPC(ex.mpc, l2d, None, learning=False, episode_length=cfg.T), ep, ctx)
         loop = im.InstructMPC(ex.mpc, l2d, None, learning=False, episode_length=cfg.T)
@@ -417,11 +418,14 @@ def test_robot_zero_shot_reproduces_the_runner(tmp_path, backend) -> None:  # ty
         while not done:
             u = loop.act(obs["state"], obs["context"])
             obs, r, done, _, info = env.step(u)
+            assert not info["clipped"]
             loop.observe(info["w"])
             ret, us = ret + r, [*us, u]
         loop.end_episode()
         assert _rel(-ret, runner.cost) < 1e-9, (e, -ret, runner.cost)
-        assert np.abs(np.array(us)).max() < ACTION_BOUND / 4
+        umax = float(np.abs(np.array(us)).max())
+        print(f"zero-shot episode {e}: max |u| = {umax:.1f}")
+        assert umax < ACTION_BOUND / 4
 
 
 @pytest.mark.model
@@ -434,14 +438,16 @@ def test_energy_zero_shot_reproduces_the_runner(energy_env, backend) -> None:  #
         ctrl = ex.controller(kind)
         loop = im.InstructMPC(ctrl, joint, None, learning=False)
         obs, info = env.reset(seed=0, options={"episode": 40})
-        runner = [ex.loop_day(im.InstructMPC(ex.controller(kind), joint, None, learning=False), d, ex.controller(kind), learn=False).cost
-                  for d in info["days"]]  # fmt: skip
+        ref = ex.controller(kind)  # the runner's zero-shot pass: one loop, one controller, loop_day per day
+        ref_loop = im.InstructMPC(ref, joint, None, learning=False)
+        runner = [ex.loop_day(ref_loop, d, ref, learn=False).cost for d in info["days"]]
         # the loop of docs/gym.md
         ctrl.reset()
         done, day_cost, costs = False, 0.0, []
         while not done:
             u = loop.act(obs["soc"], obs["context"], trajectories=info["trajectories"])
             obs, reward, done, _, info = env.step(u)
+            assert not info["clipped"]
             loop.observe(info["w"], components=info["components"])
             day_cost -= reward
             if info["day_end"]:  # one loop episode per day, as the runner

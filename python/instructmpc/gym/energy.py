@@ -94,12 +94,14 @@ class BuildingEnergyEnv(gym.Env[dict[str, Any], NDArray[np.float64]]):
         cfg = EnergyConfig(days=ALL_DAYS) if config is None else config
         if not isinstance(cfg, EnergyConfig):
             raise InvalidArgumentError("config", f"expected an EnergyConfig, got {type(cfg).__name__}")
-        self.days = check_int("days", days, maximum=cfg.days)
+        check_int("days", days, maximum=cfg.days)
+        self.days = int(days)
         self.carry_soc = check_bool("carry_soc", carry_soc)
         self.config = cfg
         tariff = cfg.tariff.hourly()
         self._prices = np.tile(tariff, 3)[: HOURS + cfg.horizon]  # = controllers.day_prices(config)
-        self.action_space = spaces.Box(0.0, 1.0, shape=(2,), dtype=np.float64)
+        self._box = spaces.Box(0.0, 1.0, shape=(2,), dtype=np.float64)
+        self.action_space = self._box
         self.observation_space = spaces.Dict(
             {
                 "soc": spaces.Box(0.0, 1.0, shape=(1,), dtype=np.float64),
@@ -212,7 +214,7 @@ class BuildingEnergyEnv(gym.Env[dict[str, Any], NDArray[np.float64]]):
         exp = self._exp
         if exp is None or self._d >= len(self._days):
             raise InvalidArgumentError(None, "step() needs a running episode: call reset()")
-        a, clipped = check_action(action, self.action_space)
+        a, clipped = check_action(action, self._box)
         day, h, data = self._days[self._d], self._hour, exp.data
         pv, load = float(data.pv[day, h]), float(data.load[day, h])
         x, flows = exp.plant.step(self._soc, float(a[0]), float(a[1]), pv, load, float(self._prices[h]))

@@ -84,7 +84,8 @@ class RobotWindEnv(gym.Env[dict[str, Any], NDArray[np.float64]]):
             families=tuple(families), lead_steps=cfg.lead_steps, distractor_prob=cfg.distractor_prob
         )
         self.P = np.asarray(LqMpc(self.plant.A, self.plant.B, self.plant.Q, self.plant.R, cfg.horizon).P)
-        self.action_space = spaces.Box(-ACTION_BOUND, ACTION_BOUND, shape=(2,), dtype=np.float64)
+        self._box = spaces.Box(-ACTION_BOUND, ACTION_BOUND, shape=(2,), dtype=np.float64)
+        self.action_space = self._box
         self.observation_space = spaces.Dict(
             {
                 "state": spaces.Box(-self.state_bound(), self.state_bound(), dtype=np.float64),
@@ -167,7 +168,7 @@ class RobotWindEnv(gym.Env[dict[str, Any], NDArray[np.float64]]):
         ep = self._episode
         if ep is None or self._t >= self.plant.T:
             raise InvalidArgumentError(None, "step() needs a running episode: call reset()")
-        u, clipped = check_action(action, self.action_space)
+        u, clipped = check_action(action, self._box)
         x, t = self._x, self._t
         w = ep.w[t]
         stage = self.plant.stage_cost(x, u)
