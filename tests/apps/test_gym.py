@@ -392,7 +392,13 @@ def test_energy_start_option(energy_env) -> None:  # type: ignore[no-untyped-def
 # Zero-shot on the bundled model: the same costs as the runners
 # --------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def backend():  # type: ignore[no-untyped-def]
+def backend(request):  # type: ignore[no-untyped-def]
+    """The bundled model, for scoring only: the suite's shared ``bundled_backend`` where
+    ``tests/conftest.py`` has it, else loaded here once for this module."""
+    try:
+        return request.getfixturevalue("bundled_backend")
+    except pytest.FixtureLookupError:
+        pass
     pytest.importorskip("torch")
     pytest.importorskip("transformers")
     from instructmpc.l2d.hf import HFCausalLMBackend
