@@ -101,6 +101,7 @@ bench: build server
 	$(PY) scripts/bench_header.py > $(BENCH_OUT)/header.txt
 	cargo bench --bench core 2>&1 | grep -E '^[a-z_0-9]+ +time:|^[a-z_0-9]+$$|time:' | tee $(BENCH_OUT)/core.txt
 	$(PY) benches/compare.py | tee $(BENCH_OUT)/compare.txt
+	$(PY) benches/gym_bench.py | tee $(BENCH_OUT)/gym.txt
 	$(PY) benches/l2d_bench.py --threads 1 | tee $(BENCH_OUT)/l2d.json
 	$(PY) -m instructmpc serve-model --bench 64 --threads 1 | tee $(BENCH_OUT)/served.json
 
