@@ -8,6 +8,8 @@
 - :mod:`.dpo_learner`: preference pairs and DPO rounds of the language model;
 - :mod:`.head_learner`: the affine head's online step inside the loop;
 - :mod:`.affine_head`: the provable learner (frozen LM features, ``ŵ = Θ φ(c)``, online steps);
+- :mod:`.gate`: the trust gate (a learned λ ∈ [0, 1] on the forecast; λ = 0 is classic MPC);
+- :mod:`.steps_rule`: the step sizes of the delayed projected step (paper, adaptive);
 - :mod:`.rundir`: what is stored where, resume (:class:`RunDir`, :class:`MemoryRunDir`);
 - :mod:`.training`: pair selection for a round, inline and background rounds.
 
@@ -19,6 +21,7 @@ from .affine_head import AffineHead, OgdSettings
 from .dpo_learner import DpoLearner, DpoLearnerSettings
 from .errors import LoopError, LoopInputError, LoopStateError, RunDirMismatchError, TrainingFailedWarning
 from .forecast import Forecast
+from .gate import TrustGate
 from .head_learner import HeadLearner
 from .instructmpc import InstructMPC, ScenarioController
 from .learner import Learner
@@ -43,5 +46,6 @@ __all__ = [
     "RunDirMismatchError",
     "ScenarioController",
     "TrainingFailedWarning",
+    "TrustGate",
     "select_pairs",
 ]

@@ -19,6 +19,8 @@ where ``L_s`` uses the window ``w_{s..s+h_s−1}`` truncated at its episode's en
 the ball ``‖Θ‖ ≤ radius`` (D = 2 radius) and G is the gradient bound the step size is set with.
 This is exactly :meth:`~instructmpc.theory.TheorySystem.online` with ``episode_lengths``
 (Rust), which the tests check it against; here the steps come one at a time, as the plant runs.
+``OgdSettings(step="adaptive")`` replaces η_τ by AdaGrad-norm on the applied gradients
+(:mod:`.steps_rule`), ``η_τ = D / √((2k−1)(g0² + Σ_{r≤τ−k+1} ‖∇L_r‖²))``.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ import json
 import os
 import time
 from collections import deque
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -38,6 +40,7 @@ from numpy.typing import NDArray
 from .._durable import atomic_savez
 from ..l2d.errors import InvalidArgumentError
 from .errors import LoopInputError, LoopStateError, RunDirMismatchError
+from .steps_rule import DelayedStep, StepRule, check_g0, check_step_rule
 
 __all__ = ["STATE_FILE", "AffineHead", "FeatureMap", "OgdSettings"]
 
@@ -73,11 +76,18 @@ class OgdSettings:
             the run, e.g. estimated on historical data; Theorem 1 holds for any non-increasing η,
             its bound is evaluated with the G measured on the run).
         loss: ``"tailored"`` (ψ̂'Hψ̂, Corollary 1), ``"mse"`` or ``"mae"``.
+        step: ``"paper"`` (``η_τ`` above) or ``"adaptive"`` (AdaGrad-norm on the applied
+            gradients: ``η_τ = D / √((2k−1)(g0² + Σ ‖∇L‖²))``; ``grad_bound`` is then only
+            the default ``g0``).
+        g0: the adaptive step's initial accumulator, in the gradient's units (>= 0; default
+            ``grad_bound``, so the first steps are about the paper's).
     """
 
     radius: float
     grad_bound: float
     loss: str = "tailored"
+    step: StepRule = "paper"
+    g0: float | None = None
 
     def __post_init__(self) -> None:
         for name in ("radius", "grad_bound"):
@@ -86,6 +96,16 @@ class OgdSettings:
                 raise InvalidArgumentError(name, f"must be a finite number > 0, got {v!r}")
         if self.loss not in _LOSSES:
             raise InvalidArgumentError("loss", f"must be one of {_LOSSES}, got {self.loss!r}")
+        object.__setattr__(self, "step", check_step_rule(self.step))
+        object.__setattr__(self, "g0", check_g0(self.g0))
+
+    def fingerprint(self) -> dict[str, Any]:
+        """The settings a saved head must match; the step rule and ``g0`` only when the step is
+        not the paper's, so heads saved before the rule existed still open."""
+        out: dict[str, Any] = {"radius": self.radius, "grad_bound": self.grad_bound, "loss": self.loss}
+        if self.step != "paper":
+            out.update(step=self.step, g0=self.g0)
+        return out
 
     @property
     def diameter(self) -> float:
@@ -152,6 +172,8 @@ class AffineHead:
         self._t = 0  # step within the episode
         self._pending: deque[_Pending] = deque()
         self._acted: _Pending | None = None
+        g0 = settings.grad_bound if settings.g0 is None else settings.g0
+        self._step = DelayedStep(settings.step, settings.diameter, self.k, settings.grad_bound, g0)
         self.stats: dict[str, float] = {"updates": 0, "projections": 0, "update_seconds": 0.0}
 
     # -- parameters -------------------------------------------------------------------------
@@ -172,9 +194,9 @@ class AffineHead:
         return th
 
     def learning_rate(self, tau: int) -> float:
-        """``η_τ = D / (G √(2(2k−1)(τ+1)))`` at global step τ."""
-        s = self.settings
-        return s.diameter / (s.grad_bound * np.sqrt(2.0 * (2 * self.k - 1) * (tau + 1.0)))
+        """``η_τ = D / (G √(2(2k−1)(τ+1)))`` at global step τ (the ``"paper"`` step; the adaptive
+        step's η depends on the gradients seen, not on τ alone)."""
+        return self._step.paper_rate(tau)
 
     def prefetch(self, contexts: Any) -> None:
         """Compute (and cache) the features of contexts ahead of step-by-step use."""
@@ -242,8 +264,11 @@ class AffineHead:
         h = len(window)
         # ∇_Θ L = φ ⊗ ∇_ŵ L (ŵ = Θ φ is linear in Θ), rows j >= h zero
         _, g_w = self.core.loss_grad_prediction(self.settings.loss, window, p.w_hat[:h])
+        grad = np.einsum("p,jn->pjn", p.phi, np.asarray(g_w))
+        # the adaptive rule needs ‖∇_Θ L‖ = ‖φ‖ ‖∇_ŵ L‖; the paper rule does not look at it
+        norm = float(np.linalg.norm(p.phi) * np.linalg.norm(g_w)) if self._step.rule == "adaptive" else 0.0
         th = self.theta.copy()
-        th[:, :h] -= self.learning_rate(tau) * np.einsum("p,jn->pjn", p.phi, np.asarray(g_w))
+        th[:, :h] -= self._step.rate(tau, norm) * grad
         nrm = float(np.linalg.norm(th))
         if nrm > self.settings.radius:
             th *= self.settings.radius / nrm
@@ -259,7 +284,7 @@ class AffineHead:
         return {
             "features": self.features.fingerprint(),
             "theta0_sha256": th,
-            "settings": asdict(self.settings),
+            "settings": self.settings.fingerprint(),
             "shape": list(self.shape),
         }
 
@@ -273,7 +298,9 @@ class AffineHead:
         windows = np.zeros((len(pend), self.k, self.n))
         for i, p in enumerate(pend):
             windows[i, : len(p.window)] = np.stack(p.window)
+        step = self._step.state("head") if self._step.rule != "paper" else {}  # paper files stay as they were
         return {
+            **step,
             "head_fingerprint": np.array(json.dumps(self.fingerprint(), sort_keys=True)),
             "head_theta": self.theta.copy(),
             "head_tau": np.array(self.tau),
@@ -296,6 +323,7 @@ class AffineHead:
             raise RunDirMismatchError("state", f"saved Θ has shape {theta.shape}, this head {self.shape}")
         self.theta = theta
         self.tau, self.episodes = int(state["head_tau"]), int(state["head_episodes"])
+        self._step.restore(state, "head")
         self._pending = deque(
             _Pending(int(t), np.array(ph), np.array(wh), list(np.array(win[:ln])), closed=True)
             for t, ph, wh, win, ln in zip(

@@ -27,6 +27,7 @@ from ..l2d.backend import ScoringBackend, require_trainable
 from .dpo_learner import DpoLearner, DpoLearnerSettings, PairRule, Training
 from .forecast import Forecast
 from .forecasters import HeadForecaster, L2DLike, make_forecaster
+from .gate import TrustGate, attach_gate
 from .head_learner import HeadLearner
 from .learner import Learner
 from .rundir import MemoryRunDir, RunDir, RunStorage
@@ -84,6 +85,10 @@ class InstructMPC:
             rounds train; each new adapter is then put on the server, or, where the server
             cannot take it, scoring moves to the local tuned model (with a warning). Without it a
             served L2D runs zero-shot (a warning says so).
+        gate: a :class:`~instructmpc.TrustGate`: the controller gets the forecast scaled by a
+            learned λ ∈ [0, 1] (λ = 0: classic MPC), the loop's last learner; its state is
+            ``gate.npz`` in ``run_dir`` (a run directory made with a gate must be reopened with
+            one, and the reverse). ``docs/gate.md``.
     """
 
     def __init__(
@@ -103,6 +108,7 @@ class InstructMPC:
         replay: int | None = None,
         episode_length: int | None = None,
         train_backend: ScoringBackend | None = None,
+        gate: TrustGate | None = None,
     ) -> None:
         if not isinstance(controller, LqMpc) and not (
             isinstance(getattr(controller, "horizon", None), int) and callable(getattr(controller, "act", None))
@@ -132,7 +138,7 @@ class InstructMPC:
         trainable = None if train_backend is None else require_trainable(train_backend, "train_backend")
         self.learning = bool(learning)
         self._run: RunStorage = MemoryRunDir() if run_dir is None else RunDir(run_dir)
-        # the learner of this kind of l2d (a trust gate on the forecast would be added after it)
+        # the learner of this kind of l2d (a trust gate on the forecast comes after it)
         self._dpo: DpoLearner | None = None
         if isinstance(self._forecaster, HeadForecaster):
             learner: Learner = HeadLearner(self._forecaster.head, learning=self.learning)
@@ -145,7 +151,8 @@ class InstructMPC:
                 train_backend=trainable,
             )
             learner = self._dpo
-        self._learners: tuple[Learner, ...] = (learner,)
+        gated = attach_gate(gate, self._run, controller, l2d, self.horizon, self.n)  # the gate comes last
+        self._learners: tuple[Learner, ...] = (learner,) if gated is None else (learner, gated)
         self._episodes = 0  # the first learner that counts episodes says how many have ended
         counted = False
         for lr in self._learners:
