@@ -43,6 +43,7 @@ directory made with a gate reopened without one, or the reverse, raises
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import time
@@ -105,7 +106,9 @@ class TrustGate:
         grad_bound: G, a bound on ``‖∇L‖`` (the paper step); also the adaptive step's default
             ``g0``. In the loss's units per unit of λ.
         g0: the adaptive step's initial accumulator (>= 0, the gradient's units); default
-            ``grad_bound``, or, without one, the norm of the first non-zero gradient.
+            ``grad_bound``, or, without one, the gradient bound of the first window with a
+            non-zero gradient, ``max_{λ ∈ [0,1]^m} ‖∇L_s(λ)‖`` (:meth:`window_gradient_bound`),
+            so that a small first gradient makes a small first step.
         per_module: one λ per module of an additive :class:`~instructmpc.JointL2D` plus one for
             its baseline (names: ``"baseline"`` and the module names); else one λ
             (``"forecast"``).
@@ -268,6 +271,23 @@ class TrustGate:
             val, g = float(np.sum(e * e)), 2.0 * e
         return float(val), np.einsum("ijn,jn->i", parts, g)
 
+    def window_gradient_bound(self, window: ArrayLike, parts: ArrayLike) -> float:
+        """``max_{λ ∈ [0,1]^m} ‖∇_λ L(λ)‖`` for one window (``(h, n)``) and its parts
+        (``(m, h, n)``): the gradient is affine in λ, so its norm is largest at a vertex of the box.
+        The adaptive step's default ``g0`` (the first window with a non-zero one)."""
+        w = np.asarray(window, dtype=np.float64)
+        pa = np.asarray(parts, dtype=np.float64)
+        best = 0.0
+        for vertex in itertools.product((0.0, 1.0), repeat=pa.shape[0]):
+            _, g = self._loss_grad(w, pa, np.einsum("i,ijn->jn", np.array(vertex), pa))
+            best = max(best, float(np.linalg.norm(g)))
+        return best
+
+    @property
+    def g0_used(self) -> float | None:
+        """The adaptive step's initial accumulator in use (``None`` until set; see ``g0``)."""
+        return None if self._step is None else self._step.g0
+
     # -- the Learner protocol -----------------------------------------------------------------
     def resume(self, run: RunStorage) -> int | None:
         """Restore ``gate.npz`` from ``run`` (:class:`RunDirMismatchError` if another gate wrote
@@ -344,6 +364,11 @@ class TrustGate:
             g = np.zeros(len(self._lam))
         else:
             _, g = self._loss_grad(p.window[:h], p.parts[:, :h], p.pred[:h])
+        if stepper.rule == "adaptive" and stepper.g0 is None and h > 0:
+            # the scale of the gradients, before any is accumulated: this window's gradient bound
+            # (without it the first step would have length D/√(2k−1), however small the gradient)
+            bound = self.window_gradient_bound(p.window[:h], p.parts[:, :h])
+            stepper.g0 = bound if bound > 0.0 else None
         eta = stepper.rate(tau, float(np.linalg.norm(g)) if stepper.rule == "adaptive" else 0.0)
         lam = self._lam - eta * g
         clipped = np.clip(lam, 0.0, 1.0)

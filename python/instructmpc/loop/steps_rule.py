@@ -10,8 +10,9 @@ gradient ``g_s`` of step ``s = τ − k + 1`` (a delay of ``k − 1`` steps, The
 - ``"adaptive"``: AdaGrad-norm on the gradients applied so far, this one included,
   ``η_τ = D / √((2k−1)(g0² + Σ_{r≤s} ‖g_r‖²))``. ``g0`` is the initial accumulator, in the
   gradient's units: without it (``g0 = 0``) the first step has length ``D/√(2k−1)`` whatever the
-  gradient's scale. ``g0`` may be left to the data: it is then the norm of the first non-zero
-  gradient (while every gradient is zero, nothing moves and η is 0).
+  gradient's scale. ``g0`` may be left to the learner, which sets it from its first data (the
+  trust gate: the first window's gradient bound); if nothing has set it, the norm of the first
+  non-zero gradient is taken (while every gradient is zero, nothing moves and η is 0).
 
 The regret bounds of both rules are in :mod:`instructmpc.theory` (``theorem1_bound``,
 ``adaptive_regret_bound``); ``docs/gate.md`` derives the adaptive one.
@@ -56,8 +57,8 @@ class DelayedStep:
         diameter: D, the diameter of the set the learner projects on (> 0).
         k: the horizon; the delay is ``k − 1`` (>= 1).
         grad_bound: G of the paper rule (> 0); required by ``"paper"``, unused by ``"adaptive"``.
-        g0: the adaptive rule's initial accumulator ``√(g0²)`` (>= 0); ``None``: the norm of the
-            first non-zero gradient.
+        g0: the adaptive rule's initial accumulator (>= 0); ``None``: set later by the learner
+            (attribute ``g0``), else the norm of the first non-zero gradient.
 
     Attributes:
         acc: ``Σ ‖g_r‖²`` over the gradients applied so far (adaptive rule).

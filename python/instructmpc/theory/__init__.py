@@ -5,11 +5,14 @@ update with the tailored, MSE or MAE loss; the regret quadratic ``J(θ) − J*``
 hindsight optimum θ*, and Theorem 1's bound and Corollary 1's constant from their formulas.
 The numerics on the hot path (loss gradients, the online loop, the tailored loss
 discrepancy) are Rust (``instructmpc._core.TheoryCore``). :mod:`.chained` runs the same
-learner over episodes played one after another (one θ, step size in global time).
+learner over episodes played one after another (one θ, step size in global time);
+:mod:`.adaptive` bounds the delayed step's regret from the observed gradients, for any
+non-increasing steps and for the adaptive (AdaGrad-norm) rule.
 """
 
 from __future__ import annotations
 
+from .adaptive import DelayedRegretBound, adaptive_learning_rates, adaptive_regret_bound, delayed_regret_bound
 from .bounds import (
     Corollary1Constant,
     Theorem1Bound,
@@ -45,14 +48,18 @@ __all__ = [
     "AffineL2D",
     "ChainedRegret",
     "Corollary1Constant",
+    "DelayedRegretBound",
     "HindsightSolution",
     "OnlineResult",
     "ParameterBall",
     "RegretQuadratic",
     "Theorem1Bound",
     "TheorySystem",
+    "adaptive_learning_rates",
+    "adaptive_regret_bound",
     "check_episode_lengths",
     "corollary1_constant",
+    "delayed_regret_bound",
     "episode_horizons",
     "episode_slices",
     "gelfand_constant",
