@@ -244,7 +244,9 @@ def test_gradient_matches_finite_differences() -> None:
             parts = rng.normal(scale=0.5, size=(m, h, 2))
             lam = rng.uniform(0, 1, m)
 
-            def L(lam: np.ndarray, window: np.ndarray = window, parts: np.ndarray = parts, h: int = h) -> float:
+            def L(
+                lam: np.ndarray, window: np.ndarray = window, parts: np.ndarray = parts, h: int = h, loss: str = loss
+            ) -> float:
                 e = window - np.einsum("i,ijn->jn", lam, parts)
                 if loss == "mse":
                     return float(np.sum(e * e))
@@ -487,7 +489,7 @@ def test_run_dir_with_and_without_a_gate_do_not_mix(tmp_path: Path) -> None:
     with pytest.raises(RunDirMismatchError, match="made with a TrustGate") as e:
         im.InstructMPC(mpc, make_l2d(NOISY), gated, learning=False)
     assert e.value.argument == "gate"
-    with pytest.raises(RunDirMismatchError, match="lam0=0.9") as e:
+    with pytest.raises(RunDirMismatchError, match=r"lam0=0\.9") as e:
         im.InstructMPC(mpc, make_l2d(NOISY), gated, learning=False, gate=TrustGate(0.5))
     assert e.value.argument == "gate"
     with pytest.raises(RunDirMismatchError, match="step='adaptive'"):
