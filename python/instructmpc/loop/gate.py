@@ -91,9 +91,7 @@ class _Pending:
     lam: NDArray[np.float64]  # (m,) the λ it was predicted with
     parts: NDArray[np.float64]  # (m, h, n) the forecast's parts: ŵ = Σ_i λ_i parts_i
     pred: NDArray[np.float64]  # (h, n) the gated prediction the controller got
-    window: NDArray[np.float64]  # (k, n) revealed w_τ, w_{τ+1}, ... (the first `length` rows)
-    length: int = 0
-    closed: bool = False  # its episode ended: the window is final
+    end: int | None = None  # the global step its episode ended at (its window stops there); None: open
 
 
 class TrustGate:
@@ -160,6 +158,10 @@ class TrustGate:
         self._joint: JointL2D | None = None
         self._step: DelayedStep | None = None
         self._pending: deque[_Pending] = deque()
+        # the last k revealed w's, w_τ at rows τ % k and τ % k + k: all that a pending window
+        # still needs, and any window of <= k rows is one contiguous slice (two rows written per
+        # step, instead of one per open window)
+        self._wbuf = np.zeros((0, 0))
         self._acted: _Pending | None = None
         self._run: RunStorage = MemoryRunDir()
         self.stats: dict[str, float] = {"updates": 0, "projections": 0, "update_seconds": 0.0}
@@ -219,6 +221,7 @@ class TrustGate:
         else:
             self.names = ("forecast",)
         self.loss, self.k, self.n = loss, int(k), int(n)
+        self._wbuf = np.zeros((2 * self.k, self.n))
         self._core = TheoryCore.from_mpc(controller) if isinstance(controller, LqMpc) and loss == "tailored" else None
         m = len(self.names)
         self._lam = np.full(m, self.lam0)
@@ -261,15 +264,22 @@ class TrustGate:
     def _loss_grad(
         self, window: NDArray[np.float64], parts: NDArray[np.float64], w_hat: NDArray[np.float64]
     ) -> tuple[float, NDArray[np.float64]]:
-        """``(L, ∇_λ L)`` at the prediction ``w_hat`` (h, n): ∇_λ L = ⟨∇_ŵ L, part_i⟩, as ŵ is
-        linear in λ."""
+        """``(L, ∇_λ L)`` at the prediction ``w_hat`` (h, n)."""
+        val, g = self._loss_grad_list(window, parts, w_hat)
+        return val, np.array(g)
+
+    def _loss_grad_list(
+        self, window: NDArray[np.float64], parts: NDArray[np.float64], w_hat: NDArray[np.float64]
+    ) -> tuple[float, list[float]]:
+        """``(L, ∇_λ L)`` with the gradient as floats: ∇_λ L = ⟨∇_ŵ L, part_i⟩, as ŵ is linear in λ.
+        (Plain floats: on the per-step path numpy's call overhead on (m,) arrays is most of the cost.)"""
         if self._core is not None:
             val, g_w = self._core.loss_grad_prediction("tailored", window, w_hat)
-            g = np.asarray(g_w)
+            gw = np.asarray(g_w)
         else:
             e = w_hat - window
-            val, g = float(np.sum(e * e)), 2.0 * e
-        return float(val), np.einsum("ijn,jn->i", parts, g)
+            val, gw = float(np.vdot(e, e)), 2.0 * e
+        return float(val), [float(np.vdot(part, gw)) for part in parts]
 
     def window_gradient_bound(self, window: ArrayLike, parts: ArrayLike) -> float:
         """``max_{λ ∈ [0,1]^m} ‖∇_λ L(λ)‖`` for one window (``(h, n)``) and its parts
@@ -311,14 +321,14 @@ class TrustGate:
         self._stepper()
         lam = self._lam
         if self._joint is None:
-            parts = np.array(forecast.mean, dtype=np.float64)[None]
-            mean = lam[0] * parts[0]
-            trajectories = lam[0] * forecast.trajectories
+            parts = np.asarray(forecast.mean, dtype=np.float64)[None]  # a view: the forecast is not changed
+            scale = float(lam[0])
+            mean = scale * parts[0]
+            trajectories = scale * forecast.trajectories
         else:
             parts, trajectories = self._module_parts(step, forecast.horizon, lam)
             mean = np.einsum("i,ijn->jn", lam, parts)
-        window = np.zeros((self.k, self.n))
-        self._acted = _Pending(self.tau, lam.copy(), parts, mean, window)
+        self._acted = _Pending(self.tau, lam.copy(), parts, mean)
         return Forecast(forecast.names, forecast.probabilities, trajectories, mean, forecast.t, forecast.context)
 
     def _module_parts(
@@ -346,10 +356,9 @@ class TrustGate:
             raise LoopStateError("w", "observe(w) without a gated step (the loop calls forecast() in act())")
         step, self._acted = self._acted, None
         self._pending.append(step)
-        for p in self._pending:
-            if not p.closed and p.length < self.k:
-                p.window[p.length] = w
-                p.length += 1
+        row = self.tau % self.k
+        self._wbuf[row] = w
+        self._wbuf[row + self.k] = w
         s = self.tau - self.k + 1
         if s >= 0 and self._pending and self._pending[0].tau == s:
             self._apply(self._pending.popleft(), self.tau)
@@ -359,29 +368,38 @@ class TrustGate:
     def _apply(self, p: _Pending, tau: int) -> None:
         t0 = time.perf_counter()
         stepper = self._stepper()
-        h = min(p.length, p.pred.shape[0])
+        window = self._window(p, tau + 1)
+        h = min(len(window), p.pred.shape[0])
         if h == 0:  # nothing was predicted (or revealed) for this step: a zero gradient
-            g = np.zeros(len(self._lam))
+            g = [0.0] * len(self._lam)
         else:
-            _, g = self._loss_grad(p.window[:h], p.parts[:, :h], p.pred[:h])
-        if stepper.rule == "adaptive" and stepper.g0 is None and h > 0:
-            # the scale of the gradients, before any is accumulated: this window's gradient bound
-            # (without it the first step would have length D/√(2k−1), however small the gradient)
-            bound = self.window_gradient_bound(p.window[:h], p.parts[:, :h])
-            stepper.g0 = bound if bound > 0.0 else None
-        eta = stepper.rate(tau, float(np.linalg.norm(g)) if stepper.rule == "adaptive" else 0.0)
-        lam = self._lam - eta * g
-        clipped = np.clip(lam, 0.0, 1.0)
-        self.stats["projections"] += bool(np.any(clipped != lam))
-        self._lam = clipped
+            _, g = self._loss_grad_list(window[:h], p.parts[:, :h], p.pred[:h])
+            if stepper.rule == "adaptive" and stepper.g0 is None:
+                # the gradients' scale before any is accumulated: this window's gradient bound
+                # (without it the first step would have length D/√(2k−1), however small the gradient)
+                bound = self.window_gradient_bound(window[:h], p.parts[:, :h])
+                stepper.g0 = bound if bound > 0.0 else None
+        eta = stepper.rate(tau, math.sqrt(sum(x * x for x in g)) if stepper.rule == "adaptive" else 0.0)
+        moved = [float(lam) - eta * gi for lam, gi in zip(self._lam, g, strict=True)]
+        clipped = [min(1.0, max(0.0, x)) for x in moved]
+        self.stats["projections"] += clipped != moved
+        self._lam = np.array(clipped)
         self.stats["updates"] += 1
         self.stats["update_seconds"] += time.perf_counter() - t0
+
+    def _window(self, p: _Pending, revealed: int) -> NDArray[np.float64]:
+        """``(h, n)`` the window of ``p`` when ``w`` is revealed up to global step ``revealed − 1``:
+        ``w_{p.tau..}``, at most k rows, cut at its episode's end."""
+        stop = min(p.tau + self.k, revealed if p.end is None else min(p.end, revealed))
+        start = p.tau % self.k
+        return self._wbuf[start : start + stop - p.tau]
 
     def end_episode(self, revealed: Sequence[RevealedWindow], episode: int) -> int:
         """The open windows are final (their gradients come at their scheduled steps, in the next
         episode); saves ``gate.npz``. Returns 0."""
         for p in self._pending:
-            p.closed = True
+            if p.end is None:
+                p.end = self.tau
         self._save()
         return 0
 
@@ -406,10 +424,15 @@ class TrustGate:
         m, k, n = len(self.names), self.k, self.n
         parts = np.zeros((len(pend), m, k, n))
         preds = np.zeros((len(pend), k, n))
+        windows = np.zeros((len(pend), k, n))
+        lengths = np.zeros(len(pend), dtype=np.int64)
         for i, p in enumerate(pend):
             h = p.pred.shape[0]
             parts[i, :, :h] = p.parts
             preds[i, :h] = p.pred
+            win = self._window(p, self.tau)
+            windows[i, : len(win)] = win
+            lengths[i] = len(win)
         return {
             "gate_fingerprint": np.array(json.dumps(self.fingerprint(), sort_keys=True)),
             "gate_lam": self._lam.copy(),
@@ -420,8 +443,8 @@ class TrustGate:
             "gate_pending_parts": parts,
             "gate_pending_pred": preds,
             "gate_pending_h": np.array([p.pred.shape[0] for p in pend], dtype=np.int64),
-            "gate_pending_windows": np.array([p.window for p in pend]).reshape(len(pend), k, n),
-            "gate_pending_lengths": np.array([p.length for p in pend], dtype=np.int64),
+            "gate_pending_windows": windows,
+            "gate_pending_lengths": lengths,
             "gate_updates": np.array(int(self.stats["updates"])),
             "gate_projections": np.array(int(self.stats["projections"])),
         }
@@ -444,19 +467,23 @@ class TrustGate:
         self._lam = np.array(state["gate_lam"], dtype=np.float64)
         self.tau = int(state["gate_tau"])
         self._stepper().restore(state, "gate")
-        self._pending = deque(
-            _Pending(int(t), np.array(la), np.array(pa[:, :h]), np.array(pr[:h]), np.array(win), int(ln), closed=True)
-            for t, la, pa, pr, h, win, ln in zip(
-                state["gate_pending_tau"],
-                state["gate_pending_lam"],
-                state["gate_pending_parts"],
-                state["gate_pending_pred"],
-                state["gate_pending_h"],
-                state["gate_pending_windows"],
-                state["gate_pending_lengths"],
-                strict=True,
-            )
-        )
+        self._pending = deque()
+        self._wbuf = np.zeros((2 * self.k, self.n))
+        for t, la, pa, pr, h, win, ln in zip(
+            state["gate_pending_tau"],
+            state["gate_pending_lam"],
+            state["gate_pending_parts"],
+            state["gate_pending_pred"],
+            state["gate_pending_h"],
+            state["gate_pending_windows"],
+            state["gate_pending_lengths"],
+            strict=True,
+        ):
+            tau, length = int(t), int(ln)
+            # its window is final: it ends where the revealed part ended
+            self._pending.append(_Pending(tau, np.array(la), np.array(pa[:, :h]), np.array(pr[:h]), end=tau + length))
+            for r in range(length):
+                self._wbuf[(tau + r) % self.k] = self._wbuf[(tau + r) % self.k + self.k] = win[r]
         self.stats["updates"] = int(state["gate_updates"])
         self.stats["projections"] = int(state["gate_projections"])
         self._acted = None
