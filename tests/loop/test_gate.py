@@ -232,6 +232,26 @@ def test_gate_is_the_delayed_projected_step_of_a_numpy_loop(rule: str, G: float 
         a += n
 
 
+def test_forecasts_truncated_at_the_episode_end_are_gated_the_same_way() -> None:
+    """With ``episode_length`` the last forecasts are shorter; the windows are cut at the same
+    place, so the λ sequence is the reference's."""
+    lengths = [10, 10, 10]
+    eps = episodes(10, lengths)
+    gate = TrustGate(0.6)
+    loop = im.InstructMPC(
+        im.LqMpc(A, B, Q, R, horizon=K), make_l2d(NOISY), None, learning=False, episode_length=10, gate=gate
+    )
+    lams = []
+    for w, ctx, _ in eps:
+        lam, fc, _, _ = play(loop, gate, w, ctx)
+        loop.end_episode()
+        lams.append(lam)
+        assert [f.horizon for f in fc[-3:]] == [3, 2, 1]
+    parts = single_parts(NOISY, [lab for e in eps for lab in e[2]])
+    ref, _ = reference_lambdas(parts, np.concatenate([e[0] for e in eps]), lengths, lam0=0.6, rule="adaptive")
+    np.testing.assert_allclose(np.concatenate(lams), ref, rtol=0, atol=1e-12)
+
+
 def test_gradient_matches_finite_differences() -> None:
     _, _, H, M, _ = lq_law()
     rng = np.random.default_rng(4)
