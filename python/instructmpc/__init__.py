@@ -36,7 +36,7 @@ if TYPE_CHECKING:
     from .finetune.dpo import DpoSettings
     from .l2d import LanguageToDistribution, ScenarioLibrary
     from .l2d.joint import JointL2D
-    from .loop import AffineHead, Forecast, InstructMPC, OgdSettings
+    from .loop import AffineHead, Forecast, InstructMPC, OgdSettings, TrustGate
 
 # Names resolved on first use (they pull in the language-model stack lazily).
 _LAZY = {
@@ -47,6 +47,7 @@ _LAZY = {
     "AffineHead": "instructmpc.loop",
     "OgdSettings": "instructmpc.loop",
     "Forecast": "instructmpc.loop",
+    "TrustGate": "instructmpc.loop",
     "DpoSettings": "instructmpc.finetune.dpo",
 }
 
@@ -88,6 +89,7 @@ __all__ = [
     "ScenarioLibrary",
     "ShapeError",
     "SolverError",
+    "TrustGate",
     "__version__",
     "perfect_predictions",
     "solve_dare",
