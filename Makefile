@@ -102,7 +102,8 @@ bench: build server
 	cargo bench --bench core 2>&1 | grep -E '^[a-z_0-9]+ +time:|^[a-z_0-9]+$$|time:' | tee $(BENCH_OUT)/core.txt
 	$(PY) benches/compare.py | tee $(BENCH_OUT)/compare.txt
 	$(PY) benches/gym_bench.py | tee $(BENCH_OUT)/gym.txt
-	$(PY) benches/l2d_bench.py --threads 1 | tee $(BENCH_OUT)/l2d.json
+	$(PY) benches/gate_bench.py | tee $(BENCH_OUT)/gate.txt
+	$(PY) benches/l2d_bench.py --threads 1 | tee $(BENCH_OUT)/l2d.txt
 	$(PY) -m instructmpc serve-model --bench 64 --threads 1 | tee $(BENCH_OUT)/served.json
 
 clean:
