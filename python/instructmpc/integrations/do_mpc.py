@@ -127,6 +127,12 @@ def _extend(rows: NDArray[np.float64], entries: int, beyond: Beyond, argument: s
     return np.concatenate([rows, tail])
 
 
+def _column(value: object) -> int:
+    """A forecast column index (an int >= 0, not a bool)."""
+    check_int("columns", value, minimum=0)
+    return int(value)  # type: ignore[call-overload]
+
+
 class _TvpLayout:
     """Where each mapped forecast column goes in a template's flat vector (CasADi's ``.f``)."""
 
@@ -143,13 +149,10 @@ class _TvpLayout:
             if name not in names:
                 raise InvalidArgumentError("columns", f"{name!r} is not a tvp of the model; its tvps are {names}")
             idx = np.array([template.f["_tvp", k, name] for k in range(self.entries)], dtype=np.int64)
-            wanted = [col] if isinstance(col, (int, np.integer)) and not isinstance(col, bool) else col
-            try:
-                picked = [int(check_int("columns", c, minimum=0)) for c in wanted]  # type: ignore[union-attr]
-            except TypeError:
-                raise InvalidArgumentError(
-                    "columns", f"{name!r}: expected a column index or a sequence of them"
-                ) from None
+            wanted = [col] if isinstance(col, (int, np.integer)) else col
+            if isinstance(wanted, (str, bytes)) or not isinstance(wanted, Sequence):
+                raise InvalidArgumentError("columns", f"{name!r}: expected a column index or a sequence of them")
+            picked = [_column(c) for c in wanted]
             if len(picked) != idx.shape[1]:
                 raise ShapeError(
                     "columns", f"{name!r} has {idx.shape[1]} element(s), {len(picked)} column(s) were given"
@@ -214,6 +217,11 @@ def fill_tvp_template(
     return layout.write(template, layout.values(_as_rows(forecast, "forecast"), "forecast"))
 
 
+def _seconds(t_now: Any) -> float:
+    """do-mpc's clock as a float (it passes a 1-element array)."""
+    return float(np.asarray(t_now, dtype=np.float64).ravel()[0])
+
+
 def make_tvp_fun(
     mpc: Any,
     forecast: Callable[[float], ForecastLike],
@@ -226,12 +234,13 @@ def make_tvp_fun(
 
     Args:
         mpc: a ``do_mpc.controller.MPC`` whose ``settings.n_horizon`` is set.
-        forecast: ``forecast(t_now)`` gives the forecast made at time ``t_now`` (the MPC's clock,
-            in its time unit): an :class:`~instructmpc.Forecast`, an ``(h, n)`` array, or ``None``
+        forecast: ``forecast(t_now)`` gives the forecast made at time ``t_now`` (a float: the
+            MPC's clock in its time unit, ``k · t_step`` at the ``k``-th ``make_step``; do-mpc passes
+            a 1-element array, converted here): an :class:`~instructmpc.Forecast`, an ``(h, n)`` array, or ``None``
             (zero forecast; do-mpc itself calls ``tvp_fun(0)`` in ``set_tvp_fun`` and ``setup``,
             before any forecast exists).
         columns, beyond: as in :func:`fill_tvp_template` (checked here, once).
-        extra: ``extra(t_now, template)`` sets the tvps the forecast does not (setpoints, prices),
+        extra: ``extra(t_now, template)`` (``t_now`` a float) sets the tvps the forecast does not (setpoints, prices),
             called before the forecast is written.
 
     Returns:
@@ -243,10 +252,11 @@ def make_tvp_fun(
     if extra is not None and not callable(extra):
         raise InvalidArgumentError("extra", f"expected a callable (t_now, template) or None, got {extra!r}")
 
-    def tvp_fun(t_now: float) -> Any:
+    def tvp_fun(t_now: Any) -> Any:
+        t = _seconds(t_now)
         if extra is not None:
-            extra(t_now, template)
-        return layout.write(template, layout.values(_as_rows(forecast(t_now), "forecast"), "forecast"))
+            extra(t, template)
+        return layout.write(template, layout.values(_as_rows(forecast(t), "forecast"), "forecast"))
 
     return tvp_fun
 
@@ -352,7 +362,7 @@ class ScenarioBranches:
         self.n_branches = int(check_int("n_branches", n_branches))  # type: ignore[arg-type]
         if isinstance(columns, (str, bytes)) or not isinstance(columns, Sequence) or not columns:
             raise InvalidArgumentError("columns", f"expected a non-empty sequence of column indices, got {columns!r}")
-        self.columns = tuple(int(check_int("columns", c, minimum=0)) for c in columns)  # type: ignore[arg-type]
+        self.columns = tuple(_column(c) for c in columns)
         select_branches([1.0], 1, rule=rule, min_probability=min_probability)  # checks rule and threshold
         self.rule: BranchRule = rule
         self.min_probability = float(min_probability)
@@ -393,7 +403,7 @@ class ScenarioBranches:
             InvalidArgumentError: the model lacks the selectors (``declare`` not called), or has
                 other ``_p`` entries missing from ``parameters`` (or ``parameters`` names unknown ones).
         """
-        known = [k for k in mpc.model.p.keys() if k != "default"]
+        known = [k for k in mpc.model.p.keys() if k != "default"]  # noqa: SIM118 (a CasADi struct, not a dict)
         missing = [s for s in self.selector_names if s not in known]
         if missing:
             raise InvalidArgumentError("mpc", f"the model has no {missing}: call declare(model) before model.setup()")
@@ -411,7 +421,7 @@ class ScenarioBranches:
                 template["_p", i, k] = np.asarray(v, dtype=np.float64)
         mpc.set_p_fun(lambda t_now: template)
 
-    def values(self, forecast: Forecast | None, entries: int) -> tuple[tuple[int, ...], NDArray[np.float64]]:
+    def values(self, forecast: ForecastLike, entries: int) -> tuple[tuple[int, ...], NDArray[np.float64]]:
         """``(branches, (entries, N, size) values)`` for a forecast (zeros and ``()`` for none)."""
         size = len(self.columns)
         if forecast is None:
@@ -502,10 +512,10 @@ class ForecastMPC:
         self._bridge_seconds = 0.0
         mpc.set_tvp_fun(self._tvp_fun)
 
-    def _tvp_fun(self, t_now: float) -> Any:
+    def _tvp_fun(self, t_now: Any) -> Any:
         start = self._clock()
         if self._extra is not None:
-            self._extra(t_now, self._template)
+            self._extra(_seconds(t_now), self._template)
         if self._layout is not None:
             rows = _as_rows(self.forecast, "forecast")
             self._layout.write(self._template, self._layout.values(rows, "forecast"))

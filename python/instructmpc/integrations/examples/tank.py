@@ -8,8 +8,11 @@ same episodes (:mod:`.tank_events`) for each:
 - ``l2d``: the L2D's forecast mean ``Σ_s p(s | message) w^s`` (bundled SmolLM2-135M, the few-shot
   examples and contextual calibration of :mod:`.tank_events`), through
   :class:`~instructmpc.integrations.do_mpc.ForecastMPC`;
-- ``l2d_multistage``: the same L2D forecast, robust multi-stage MPC (``n_robust = 1``) over its two
-  most probable scenarios (:class:`~instructmpc.integrations.do_mpc.ScenarioBranches`, ``"top"``);
+- ``l2d_robust``: the same L2D, multi-stage MPC (``n_robust = 1``) whose branches follow its two
+  most probable scenarios (:class:`~instructmpc.integrations.do_mpc.ScenarioBranches`, rule
+  ``"top"``; do-mpc weighs them equally);
+- ``l2d_stochastic``: multi-stage with four branches shared out in proportion to the
+  probabilities (rule ``"proportional"``, scenarios below ``p = 0.1`` left out);
 - ``perfect_reader``: all probability on the message's true scenario (the best any reader can do
   with these scenarios);
 - ``oracle``: the true future inflow (what no forecast can beat).
@@ -34,7 +37,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..._durable import atomic_write, atomic_write_text
-from ...errors import InvalidArgumentError, check_int
+from ...errors import InvalidArgumentError, check_int, check_real
 from ...l2d.core import LanguageToDistribution
 from ...l2d.scenarios import ScenarioLibrary
 from ...loop.forecast import Forecast
@@ -44,7 +47,7 @@ from .tank_plant import H_REF, Q_EQ, TankSimulator, closed_loop_cost, tank_model
 
 __all__ = ["METHODS", "TankConfig", "TankResult", "main", "make_reader", "run"]
 
-METHODS: tuple[str, ...] = ("zero", "l2d", "l2d_multistage", "perfect_reader", "oracle")
+METHODS: tuple[str, ...] = ("zero", "l2d", "l2d_robust", "l2d_stochastic", "perfect_reader", "oracle")
 
 
 @dataclass(frozen=True)
@@ -59,8 +62,10 @@ class TankConfig:
             bridge holds the last one for the terminal entry.
         scenarios: ``"kinds"`` (quiet / surge / draw) or ``"phases"`` (with soon / now).
         methods: which of :data:`METHODS` to run.
-        n_branches, branch_rule, min_probability: the multi-stage MPC's branches (see
-            :func:`~instructmpc.integrations.do_mpc.select_branches`).
+        robust_branches, robust_min_probability: branches (rule ``"top"``) and threshold of
+            ``l2d_robust`` (see :func:`~instructmpc.integrations.do_mpc.select_branches`).
+        stochastic_branches, stochastic_min_probability: the same for ``l2d_stochastic`` (rule
+            ``"proportional"``).
     """
 
     episodes: int = 4
@@ -69,13 +74,16 @@ class TankConfig:
     n_horizon: int = 10
     scenarios: str = "kinds"
     methods: tuple[str, ...] = METHODS
-    n_branches: int = 2
-    branch_rule: str = "top"
-    min_probability: float = 0.0
+    robust_branches: int = 2
+    robust_min_probability: float = 0.0
+    stochastic_branches: int = 4
+    stochastic_min_probability: float = 0.1
 
     def __post_init__(self) -> None:
-        for name in ("episodes", "T", "n_horizon", "n_branches"):
+        for name in ("episodes", "T", "n_horizon", "robust_branches", "stochastic_branches"):
             check_int(name, getattr(self, name))
+        for name in ("robust_min_probability", "stochastic_min_probability"):
+            check_real(name, getattr(self, name), minimum=0.0, maximum=1.0)
         check_int("seed", self.seed, minimum=0)
         ev.label("quiet", self.scenarios)
         unknown = [m for m in self.methods if m not in METHODS]
@@ -132,13 +140,14 @@ def make_reader(library: ScenarioLibrary, scenarios: str, model: Any = None) -> 
 
 def _controller(method: str, cfg: TankConfig) -> ForecastMPC:
     """A fresh do-mpc MPC (no warm start carried between episodes) wrapped for the bridge."""
-    if method == "l2d_multistage":
+    if method in ("l2d_robust", "l2d_stochastic"):
+        robust = method == "l2d_robust"
         branches = ScenarioBranches(
             "inflow",
-            cfg.n_branches,
+            cfg.robust_branches if robust else cfg.stochastic_branches,
             [0],
-            rule=cfg.branch_rule,
-            min_probability=cfg.min_probability,  # type: ignore[arg-type]
+            rule="top" if robust else "proportional",
+            min_probability=cfg.robust_min_probability if robust else cfg.stochastic_min_probability,
         )
         mpc = tank_mpc(tank_model(branches), n_horizon=cfg.n_horizon, n_robust=1)
         ctrl = ForecastMPC(mpc, {}, branches=branches)
@@ -304,7 +313,7 @@ def write_outputs(res: TankResult, out: str | Path, *, plot: bool = True) -> Pat
             "calibration": ev.CALIBRATION,
         },
         "scenarios": {n: res.library[n][:, 0].round(4).tolist() for n in res.library.names} if res.library else {},
-        "versions": {"do_mpc": do_mpc.__version__, "casadi": casadi.__version__},
+        "versions": {"do_mpc": do_mpc.__version__, "casadi": str(getattr(casadi, "__version__", "?"))},
         "command": "python -m instructmpc.integrations.examples.tank",
     }
     atomic_write_text(out / "run.json", json.dumps(info, indent=2) + "\n")
@@ -362,9 +371,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument("--scenarios", choices=sorted(ev.SCENARIO_SETS), default=None)
     ap.add_argument("--methods", nargs="+", choices=METHODS, default=None)
-    ap.add_argument("--branches", type=int, default=None, help="branches of the multi-stage MPC")
-    ap.add_argument("--branch-rule", choices=("top", "proportional"), default=None)
-    ap.add_argument("--min-probability", type=float, default=None)
     ap.add_argument("--no-plot", action="store_true")
     args = ap.parse_args(argv)
     base = QUICK if args.quick else TankConfig()

@@ -219,7 +219,7 @@ def scenario_library(
     check_int("k", k)
     check_int("episodes", episodes)
     check_int("T", T)
-    if T < k:
+    if k > T:
         raise InvalidArgumentError("T", f"history episodes of {T} steps are shorter than the horizon {k}")
     rng = np.random.default_rng(seed)
     wins, labels = [], []

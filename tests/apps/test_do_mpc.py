@@ -1,0 +1,335 @@
+"""The do-mpc bridge (``instructmpc.integrations.do_mpc``) with the real do-mpc and CasADi, and the
+tank example end to end with the bundled language model.
+
+Template filling is checked entry by entry against values computed by hand; the multi-stage
+wiring is checked against the plain MPC it must reduce to; the example's quick run checks that
+the L2D's forecast beats no forecast in closed loop.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import warnings
+from typing import Any
+
+import numpy as np
+import pytest
+
+import instructmpc as im
+from instructmpc.errors import InvalidArgumentError, ShapeError
+from instructmpc.integrations import do_mpc as bridge
+from instructmpc.loop.forecast import Forecast
+
+
+@pytest.fixture(scope="module")
+def dm() -> Any:
+    pytest.importorskip("do_mpc")
+    return bridge.import_do_mpc()
+
+
+def _model(dm: Any) -> Any:
+    """x' = u + inflow + v[0] - v[1] + setpoint: tvps of sizes 1, 2 and 1."""
+    model = dm.model.Model("continuous")
+    x = model.set_variable("_x", "x")
+    u = model.set_variable("_u", "u")
+    inflow = model.set_variable("_tvp", "inflow")
+    v = model.set_variable("_tvp", "v", shape=(2, 1))
+    sp = model.set_variable("_tvp", "setpoint")
+    model.set_rhs("x", u + inflow + v[0] - v[1] + 0 * sp - 0.5 * x)
+    model.setup()
+    return model
+
+
+def _mpc(dm: Any, model: Any, n_horizon: int = 4, n_robust: int = 0) -> Any:
+    mpc = dm.controller.MPC(model)
+    mpc.settings.n_horizon = n_horizon
+    mpc.settings.n_robust = n_robust
+    mpc.settings.t_step = 1.0
+    mpc.settings.supress_ipopt_output()
+    x = model.x["x"]
+    mpc.set_objective(lterm=x**2, mterm=x**2)
+    mpc.set_rterm(u=0.01)
+    mpc.bounds["lower", "_u", "u"] = -2.0
+    mpc.bounds["upper", "_u", "u"] = 2.0
+    return mpc
+
+
+def _setup(mpc: Any) -> None:
+    with warnings.catch_warnings():  # do-mpc 5.1 calls numpy on CasADi values in setup (CasADi 3.8 warns)
+        warnings.filterwarnings("ignore", message=r"\s*casadi: a numpy function", category=FutureWarning)
+        mpc.setup()
+    mpc.x0 = np.zeros((1, 1))
+    mpc.set_initial_guess()
+
+
+MEAN = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0], [7.0, 8.0, 9.0]])  # (h = 3, n = 3)
+COLUMNS = {"inflow": 2, "v": [0, 1]}
+
+
+def _forecast(mean: np.ndarray = MEAN) -> Forecast:
+    """A two-scenario forecast whose mean is ``mean`` (scenarios ``mean ± 1``, p = 1/2 each)."""
+    W = np.stack([mean - 1.0, mean + 1.0])
+    return Forecast(("low", "high"), np.array([0.5, 0.5]), W, W.mean(axis=0), 0, "")
+
+
+def test_template_gets_the_mean_column_by_column_and_holds_the_last_row(dm: Any) -> None:
+    mpc = _mpc(dm, _model(dm))  # n_horizon 4: 5 entries, the forecast has 3 rows
+    tpl = mpc.get_tvp_template()
+    tpl["_tvp", :, "setpoint"] = 7.0
+    assert bridge.fill_tvp_template(tpl, _forecast(), COLUMNS) is tpl
+    # by hand: entry k takes row min(k, 2); inflow <- column 2, v <- columns (0, 1)
+    for k, row in enumerate([0, 1, 2, 2, 2]):
+        assert float(tpl["_tvp", k, "inflow"]) == MEAN[row, 2]
+        assert np.asarray(tpl["_tvp", k, "v"]).ravel().tolist() == MEAN[row, :2].tolist()
+        assert float(tpl["_tvp", k, "setpoint"]) == 7.0  # not mapped: kept
+    bridge.fill_tvp_template(tpl, MEAN, COLUMNS, beyond="zero")  # a plain (h, n) array works too
+    assert [float(tpl["_tvp", k, "inflow"]) for k in range(5)] == [3.0, 6.0, 9.0, 0.0, 0.0]
+    long = np.arange(24.0).reshape(8, 3)  # more rows than entries: the first 5 are used
+    bridge.fill_tvp_template(tpl, long, {"inflow": 1}, beyond="error")
+    assert [float(tpl["_tvp", k, "inflow"]) for k in range(5)] == [1.0, 4.0, 7.0, 10.0, 13.0]
+    bridge.fill_tvp_template(tpl, None, COLUMNS)  # no forecast: zeros
+    assert [float(tpl["_tvp", k, "inflow"]) for k in range(5)] == [0.0] * 5
+    bridge.fill_tvp_template(tpl, np.zeros((0, 3)), COLUMNS)  # empty forecast: zeros too
+    assert float(tpl["_tvp", 0, "v"][1]) == 0.0
+
+
+@pytest.mark.parametrize(
+    ("forecast", "columns", "kwargs", "error", "words"),
+    [
+        (MEAN, {"nope": 0}, {}, InvalidArgumentError, "not a tvp"),
+        (MEAN, {"default": 0}, {}, InvalidArgumentError, "not a tvp"),
+        (MEAN, {"v": 0}, {}, ShapeError, "2 element"),
+        (MEAN, {"inflow": [0, 1]}, {}, ShapeError, "1 element"),
+        (MEAN, {"inflow": 3}, {}, ShapeError, "column 3"),
+        (MEAN, {"inflow": -1}, {}, InvalidArgumentError, "columns"),
+        (MEAN, {"inflow": "a"}, {}, InvalidArgumentError, "columns"),
+        (MEAN, {}, {}, InvalidArgumentError, "non-empty"),
+        (MEAN[0], COLUMNS, {}, ShapeError, "(h, n)"),
+        (np.full((3, 3), np.nan), COLUMNS, {}, InvalidArgumentError, "NaN"),
+        ("text", COLUMNS, {}, InvalidArgumentError, "forecast"),
+        (MEAN, COLUMNS, {"beyond": "error"}, ShapeError, "3 rows"),
+        (MEAN, COLUMNS, {"beyond": "last"}, InvalidArgumentError, "beyond"),
+    ],
+)
+def test_bad_input_is_a_typed_error_naming_the_argument(
+    dm: Any, forecast: Any, columns: Any, kwargs: Any, error: type[Exception], words: str
+) -> None:
+    tpl = _mpc(dm, _model(dm)).get_tvp_template()
+    with pytest.raises(error, match=None) as info:
+        bridge.fill_tvp_template(tpl, forecast, columns, **kwargs)
+    assert words in str(info.value)
+    assert isinstance(info.value, im.InstructMPCError) and isinstance(info.value, ValueError)
+
+
+def test_a_template_that_is_not_an_mpc_tvp_template_is_refused(dm: Any) -> None:
+    model = _model(dm)
+    sim = dm.simulator.Simulator(model)
+    sim.set_param(t_step=1.0)
+    with pytest.raises(InvalidArgumentError, match="template"):
+        bridge.fill_tvp_template(sim.get_tvp_template(), MEAN, {"inflow": 0})  # no horizon: not an MPC's
+    with pytest.raises(InvalidArgumentError, match="template"):
+        bridge.fill_tvp_template({"inflow": 1.0}, MEAN, {"inflow": 0})
+
+
+def test_tvp_fun_reads_the_current_forecast_at_every_step(dm: Any) -> None:
+    mpc = _mpc(dm, _model(dm))
+    current: dict[float, Any] = {}
+    seen: list[float] = []
+
+    def setpoint(t_now: float, tpl: Any) -> None:
+        seen.append(t_now)
+        tpl["_tvp", :, "setpoint"] = 2.0 * t_now
+
+    fun = bridge.make_tvp_fun(mpc, current.get, COLUMNS, extra=setpoint)
+    mpc.set_tvp_fun(fun)  # do-mpc calls fun(0) here: no forecast yet, zeros
+    _setup(mpc)
+    current[0.0] = _forecast()
+    mpc.make_step(np.zeros((1, 1)))
+    assert float(mpc.opt_p_num["_tvp", 1, "inflow"]) == MEAN[1, 2]  # what the solver was given
+    assert float(mpc.opt_p_num["_tvp", 4, "setpoint"]) == 0.0
+    current[1.0] = _forecast(MEAN + 10.0)
+    mpc.make_step(np.zeros((1, 1)))
+    assert float(mpc.opt_p_num["_tvp", 4, "inflow"]) == MEAN[2, 2] + 10.0  # held
+    assert float(mpc.opt_p_num["_tvp", 0, "setpoint"]) == 2.0
+    assert seen[-2:] == [0.0, 1.0]
+    with pytest.raises(InvalidArgumentError, match="extra"):
+        bridge.make_tvp_fun(mpc, lambda t: None, COLUMNS, extra=3)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    ("p", "n", "kwargs", "want"),
+    [
+        ([0.5, 0.3, 0.2], 2, {}, (0, 1)),
+        ([0.2, 0.3, 0.5], 3, {}, (2, 1, 0)),
+        ([0.5, 0.3, 0.2], 2, {"min_probability": 0.35}, (0, 0)),  # the threshold leaves one: repeated
+        ([0.5, 0.3, 0.2], 5, {}, (0, 1, 2, 0, 0)),  # more slots than scenarios: the nominal fills them
+        ([0.4, 0.4, 0.2], 2, {}, (0, 1)),  # ties: the lower index first
+        ([2.0, 1.0, 1.0], 1, {}, (0,)),  # not normalised: normalised here
+        # proportional: shares 4 p = (2, 1.2, 0.8) -> floors (2, 1, 0), the largest remainder (0.8) gets the last slot
+        ([0.5, 0.3, 0.2], 4, {"rule": "proportional"}, (0, 0, 1, 2)),
+        ([0.5, 0.3, 0.2], 2, {"rule": "proportional"}, (0, 1)),  # (1, 0.6, 0.4): remainders 0.6 > 0.4
+        # below the threshold: no slot; (0.5, 0.3) renormalised to (0.625, 0.375) of 4 -> (2.5, 1.5) -> (3, 1)
+        ([0.5, 0.3, 0.2], 4, {"rule": "proportional", "min_probability": 0.25}, (0, 0, 0, 1)),
+    ],
+)
+def test_select_branches_by_hand(p: list[float], n: int, kwargs: Any, want: tuple[int, ...]) -> None:
+    assert bridge.select_branches(np.array(p), n, **kwargs) == want
+
+
+@pytest.mark.parametrize(
+    ("p", "n", "kwargs", "argument"),
+    [
+        ([0.5, -0.1], 2, {}, "probabilities"),
+        ([[0.5, 0.5]], 2, {}, "probabilities"),
+        ([0.0, 0.0], 2, {}, "probabilities"),
+        ([0.5, np.nan], 2, {}, "probabilities"),
+        ([0.5, 0.5], 0, {}, "n_branches"),
+        ([0.5, 0.5], 2, {"rule": "best"}, "rule"),
+        ([0.5, 0.5], 2, {"min_probability": 1.5}, "min_probability"),
+    ],
+)
+def test_select_branches_rejects_bad_input(p: Any, n: int, kwargs: Any, argument: str) -> None:
+    with pytest.raises(InvalidArgumentError) as info:
+        bridge.select_branches(np.array(p), n, **kwargs)
+    assert info.value.argument == argument
+
+
+def _branch_model(dm: Any, branches: bridge.ScenarioBranches) -> Any:
+    model = dm.model.Model("continuous")
+    x = model.set_variable("_x", "x")
+    u = model.set_variable("_u", "u")
+    d = branches.declare(model)
+    model.set_rhs("x", u + d[0] - 0.5 * x)
+    model.setup()
+    return model
+
+
+def _scenarios() -> Forecast:
+    """Three scenarios over h = 4 steps (n = 1): calm, a push of +1.5 from step 1, a pull of -1.5."""
+    W = np.zeros((3, 4, 1))
+    W[1, 1:, 0] = 1.5
+    W[2, 1:, 0] = -1.5
+    p = np.array([0.2, 0.5, 0.3])
+    return Forecast(("calm", "push", "pull"), p, W, np.einsum("s,skn->kn", p, W), 0, "")
+
+
+def test_multi_stage_branches_follow_the_most_probable_scenarios(dm: Any) -> None:
+    fc = _scenarios()
+    branches = bridge.ScenarioBranches("w", 2, [0])
+    mpc = _mpc(dm, _branch_model(dm, branches), n_horizon=4, n_robust=1)
+    ctrl = bridge.ForecastMPC(mpc, {}, branches=branches)
+    _setup(mpc)
+    u = ctrl.act(np.zeros(1), fc)
+    assert branches.last_branches == (1, 2)  # push (0.5), then pull (0.3)
+    for k in range(5):  # entry 4 (terminal) holds the last row
+        assert float(mpc.opt_p_num["_tvp", k, "w_0"]) == fc.trajectories[1, min(k, 3), 0]
+        assert float(mpc.opt_p_num["_tvp", k, "w_1"]) == fc.trajectories[2, min(k, 3), 0]
+    assert [float(mpc.opt_p_num["_p", i, "w_is_0"]) for i in range(2)] == [1.0, 0.0]  # one-hot per branch
+    assert [float(mpc.opt_p_num["_p", i, "w_is_1"]) for i in range(2)] == [0.0, 1.0]
+    # hedging between a push and a pull of equal size: the first move is close to zero
+    assert abs(float(u[0])) < 0.2
+    assert len(ctrl.timings["bridge"]) == 1 and ctrl.timings["bridge"][0] > 0
+
+
+def test_multi_stage_with_one_scenario_in_every_branch_is_the_plain_mpc_with_that_trajectory(dm: Any) -> None:
+    fc = _scenarios()
+    branches = bridge.ScenarioBranches("w", 2, [0], min_probability=0.45)  # only push passes: both branches
+    robust = bridge.ForecastMPC(_mpc(dm, _branch_model(dm, branches), n_robust=1), {}, branches=branches)
+    _setup(robust.mpc)
+    plain = bridge.ForecastMPC(_mpc(dm, _model(dm)), {"inflow": 0})
+    _setup(plain.mpc)
+    x = np.array([0.3])
+    u_robust = robust.act(x, fc)
+    u_plain = plain.act(x, fc.trajectories[1])  # the push trajectory as an (h, n) array
+    assert branches.last_branches == (1, 1)
+    assert u_plain[0] > 0.1 or u_plain[0] < -0.1  # the push matters: the test compares something
+    np.testing.assert_allclose(u_robust, u_plain, atol=1e-5)
+
+
+def test_branches_refuse_a_model_without_them_and_unknown_parameters(dm: Any) -> None:
+    branches = bridge.ScenarioBranches("w", 2, [0])
+    with pytest.raises(InvalidArgumentError, match="declare"):
+        branches.attach(_mpc(dm, _model(dm)))
+    mpc = _mpc(dm, _branch_model(dm, branches), n_robust=1)
+    with pytest.raises(InvalidArgumentError) as info:
+        branches.attach(mpc, {"gain": 1.0})
+    assert info.value.argument == "parameters"
+    for bad in ({"name": "1w"}, {"n_branches": 0}, {"columns": []}, {"rule": "all"}, {"beyond": "x"}):
+        kw: dict[str, Any] = {"name": "w", "n_branches": 2, "columns": [0], **bad}
+        with pytest.raises(InvalidArgumentError):
+            bridge.ScenarioBranches(**kw)
+    with pytest.raises(InvalidArgumentError, match=r"im\.Forecast"):
+        bridge.ForecastMPC(mpc, {}, branches=branches).act(np.zeros(1), MEAN)
+
+
+def test_missing_do_mpc_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "do_mpc", None)  # what an environment without do-mpc looks like
+    with pytest.raises(bridge.MissingDependencyError, match=r"instructmpc\[do-mpc\]") as info:
+        bridge.import_do_mpc()
+    assert isinstance(info.value, ImportError) and isinstance(info.value, im.InstructMPCError)
+
+
+def test_importing_the_package_and_the_bridge_loads_neither_do_mpc_nor_torch() -> None:
+    code = (
+        "import sys, instructmpc, instructmpc.integrations.do_mpc, instructmpc.integrations.examples.tank; "
+        "print(sorted(m for m in ('do_mpc', 'casadi', 'torch', 'transformers') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
+# -- the example, with the bundled model ---------------------------------------------------------
+@pytest.fixture(scope="module")
+def quick(dm: Any) -> Any:
+    from instructmpc.integrations.examples import tank
+
+    return tank.run(tank.QUICK, log=None)
+
+
+@pytest.mark.model
+def test_quick_example_the_l2d_forecast_beats_no_forecast(quick: Any) -> None:
+    zero, l2d, oracle = (float(quick.costs[m].sum()) for m in ("zero", "l2d", "oracle"))
+    assert oracle < l2d < zero, (oracle, l2d, zero)
+    assert quick.accuracy() >= 0.7  # the reader gets most of the messages' kind of event right
+    assert quick.timings["l2d"]["bridge"] < 0.01  # seconds per step: the bridge is not the cost
+
+
+@pytest.mark.model
+def test_quick_example_writes_its_outputs(quick: Any, tmp_path: Any) -> None:
+    from instructmpc.integrations.examples import tank
+
+    out = tank.write_outputs(quick, tmp_path / "do-mpc", plot=False)
+    rows = (out / "summary.csv").read_text().splitlines()
+    head = rows[0].split(",")
+    assert head[:4] == ["method", "episodes", "steps", "cost"] and "bridge_ms_per_step" in head
+    table = {r.split(",")[0]: dict(zip(head, r.split(","), strict=True)) for r in rows[1:]}
+    assert set(table) == {"zero", "l2d", "oracle"}
+    assert float(table["l2d"]["cost"]) == pytest.approx(float(quick.costs["l2d"].sum()), rel=1e-5)
+    assert float(table["zero"]["cost_vs_zero"]) == 1.0
+    assert float(table["l2d"]["bridge_ms_per_step"]) > 0 and float(table["l2d"]["l2d_ms_per_step"]) > 0
+    assert (out / "reader.csv").read_text().splitlines()[-1].startswith("all,30,")
+
+
+@pytest.mark.model
+def test_forecast_mpc_runs_in_the_instructmpc_loop(dm: Any, quick: Any) -> None:
+    from instructmpc.integrations.examples import tank, tank_events, tank_plant
+
+    lib = quick.library
+    reader = tank.make_reader(lib, "kinds")
+    mpc = tank_plant.tank_mpc(tank_plant.tank_model())
+    ctrl = bridge.ForecastMPC(mpc, {"inflow": 0})
+    _setup(mpc)
+    mpc.x0 = np.ones((1, 1))
+    loop = im.InstructMPC(ctrl, reader, learning=False)
+    ep = quick.episodes[0]
+    plant, h = tank_plant.TankSimulator(), 1.0
+    for t in range(4):
+        q = loop.act(np.array([h]), ep.texts[t])
+        h = plant.step(float(q[0]), ep.inflow[t])
+        loop.observe(np.array([ep.inflow[t]]))
+        fc = loop.last_forecast
+        assert fc is not None and ctrl.forecast is fc
+        np.testing.assert_allclose(fc.probabilities, quick.probabilities[0, t], atol=1e-9)
+        assert float(mpc.opt_p_num["_tvp", 2, "inflow"]) == pytest.approx(float(fc.mean[2, 0]))
+    assert tank_events.label(ep.phases[0], "kinds") in lib.names
