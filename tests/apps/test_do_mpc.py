@@ -279,6 +279,18 @@ def test_importing_the_package_and_the_bridge_loads_neither_do_mpc_nor_torch() -
     assert out.strip() == "[]"
 
 
+def test_example_command_line_without_the_language_model(dm: Any, tmp_path: Any, capsys: Any) -> None:
+    from instructmpc.integrations.examples import tank
+
+    out = tmp_path / "cli"
+    assert tank.main(["--quick", "--methods", "zero", "oracle", "--T", "12", "--out", str(out), "--no-plot"]) == 0
+    rows = [r.split(",") for r in (out / "summary.csv").read_text().splitlines()]
+    assert [r[0] for r in rows[1:]] == ["zero", "oracle"] and rows[1][2] == "12"
+    assert float(rows[2][3]) < float(rows[1][3])  # knowing the inflow helps (the first event starts by minute 10)
+    assert not (out / "reader.csv").exists()  # no language model was used
+    assert "wrote" in capsys.readouterr().out
+
+
 # -- the example, with the bundled model ---------------------------------------------------------
 @pytest.fixture(scope="module")
 def quick(dm: Any) -> Any:

@@ -381,9 +381,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             ("T", args.T),
             ("seed", args.seed),
             ("scenarios", args.scenarios),
-            ("n_branches", args.branches),
-            ("branch_rule", args.branch_rule),
-            ("min_probability", args.min_probability),
         )
         if v is not None
     }
