@@ -8,9 +8,11 @@ the L2D's forecast beats no forecast in closed loop.
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -291,12 +293,66 @@ def test_example_command_line_without_the_language_model(dm: Any, tmp_path: Any,
     assert "wrote" in capsys.readouterr().out
 
 
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_the_docs_example_runs(dm: Any) -> None:
+    doc = (ROOT / "docs" / "do-mpc.md").read_text()
+    code = re.search(r"```python\n(.*?)```", doc, re.S)
+    assert code is not None
+    space: dict[str, Any] = {}
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r"\s*casadi: a numpy function", category=FutureWarning)
+        exec(compile(code.group(1), "docs/do-mpc.md", "exec"), space)
+    assert space["u"].shape == (1,) and space["u"][0] < 1.0  # below the quiet tank's 1 m³/min: room for the surge
+    assert float(space["mpc"].opt_p_num["_tvp", 2, "inflow"]) == pytest.approx(0.7 * 1.5)
+
+
+def _table(doc: str, after: str) -> dict[str, list[str]]:
+    """The rows of the first Markdown table after the line starting with ``after``: method -> cells."""
+    lines = doc[doc.index(after) :].splitlines()
+    start = next(i for i, ln in enumerate(lines) if ln.startswith("| method"))
+    rows = {}
+    for ln in lines[start + 2 :]:
+        if not ln.startswith("|"):
+            break
+        cells = [c.strip() for c in ln.strip("|").split("|")]
+        rows[cells[0]] = cells[1:]
+    return rows
+
+
+def test_the_docs_quote_the_committed_results() -> None:
+    doc = (ROOT / "docs" / "do-mpc.md").read_text()
+    csv = [r.split(",") for r in (ROOT / "results" / "do-mpc" / "summary.csv").read_text().splitlines()]
+    head = csv[0]
+    table = _table(doc, "**Committed run**")
+    assert set(table) == {r[0] for r in csv[1:]}
+    for r in csv[1:]:
+        row = dict(zip(head, r, strict=True))
+        quoted = table[row["method"]]
+        for col, cell in zip(
+            ("cost", "cost_vs_zero", "bridge_ms_per_step", "solve_ms_per_step", "l2d_ms_per_step"), quoted, strict=True
+        ):
+            digits = len(cell.split(".")[1]) if "." in cell else 0
+            assert float(cell) == round(float(row[col]), digits), (row["method"], col, cell, row[col])
+    cost = {r[0]: float(r[head.index("cost")]) for r in csv[1:]}
+    assert cost["l2d"] < cost["zero"]  # the committed run meets the target
+
+
 # -- the example, with the bundled model ---------------------------------------------------------
 @pytest.fixture(scope="module")
-def quick(dm: Any) -> Any:
+def reader(dm: Any) -> Any:
+    """The example's L2D (bundled model, loaded once for the module)."""
+    from instructmpc.integrations.examples import tank, tank_events
+
+    return tank.make_reader(tank_events.scenario_library(tank.QUICK.n_horizon, "kinds"), "kinds")
+
+
+@pytest.fixture(scope="module")
+def quick(reader: Any) -> Any:
     from instructmpc.integrations.examples import tank
 
-    return tank.run(tank.QUICK, log=None)
+    return tank.run(tank.QUICK, model=reader, log=None)
 
 
 @pytest.mark.model
@@ -324,16 +380,15 @@ def test_quick_example_writes_its_outputs(quick: Any, tmp_path: Any) -> None:
 
 
 @pytest.mark.model
-def test_forecast_mpc_runs_in_the_instructmpc_loop(dm: Any, quick: Any) -> None:
-    from instructmpc.integrations.examples import tank, tank_events, tank_plant
+def test_forecast_mpc_runs_in_the_instructmpc_loop(dm: Any, reader: Any, quick: Any) -> None:
+    from instructmpc.integrations.examples import tank_events, tank_plant
 
     lib = quick.library
-    reader = tank.make_reader(lib, "kinds")
     mpc = tank_plant.tank_mpc(tank_plant.tank_model())
     ctrl = bridge.ForecastMPC(mpc, {"inflow": 0})
     _setup(mpc)
     mpc.x0 = np.ones((1, 1))
-    loop = im.InstructMPC(ctrl, reader, learning=False)
+    loop = im.InstructMPC(ctrl, reader, None, learning=False)
     ep = quick.episodes[0]
     plant, h = tank_plant.TankSimulator(), 1.0
     for t in range(4):
