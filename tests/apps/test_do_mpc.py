@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import instructmpc as im
-from instructmpc.errors import InvalidArgumentError, ShapeError
+from instructmpc.errors import InvalidArgumentError, NonFiniteError, ShapeError
 from instructmpc.integrations import do_mpc as bridge
 from instructmpc.loop.forecast import Forecast
 
@@ -108,7 +108,7 @@ def test_template_gets_the_mean_column_by_column_and_holds_the_last_row(dm: Any)
         (MEAN, {"inflow": "a"}, {}, InvalidArgumentError, "columns"),
         (MEAN, {}, {}, InvalidArgumentError, "non-empty"),
         (MEAN[0], COLUMNS, {}, ShapeError, "(h, n)"),
-        (np.full((3, 3), np.nan), COLUMNS, {}, InvalidArgumentError, "NaN"),
+        (np.full((3, 3), np.nan), COLUMNS, {}, NonFiniteError, "NaN"),
         ("text", COLUMNS, {}, InvalidArgumentError, "forecast"),
         (MEAN, COLUMNS, {"beyond": "error"}, ShapeError, "3 rows"),
         (MEAN, COLUMNS, {"beyond": "last"}, InvalidArgumentError, "beyond"),
@@ -263,6 +263,22 @@ def test_branches_refuse_a_model_without_them_and_unknown_parameters(dm: Any) ->
             bridge.ScenarioBranches(**kw)
     with pytest.raises(InvalidArgumentError, match=r"im\.Forecast"):
         bridge.ForecastMPC(mpc, {}, branches=branches).act(np.zeros(1), MEAN)
+
+
+def test_act_checks_the_state_and_the_forecast_before_the_solve(dm: Any) -> None:
+    ctrl = bridge.ForecastMPC(_mpc(dm, _model(dm)), COLUMNS)
+    _setup(ctrl.mpc)
+    with pytest.raises(ShapeError) as info:
+        ctrl.act(np.zeros(2), MEAN)
+    assert info.value.argument == "x"
+    with pytest.raises(NonFiniteError) as nan:
+        ctrl.act(np.array([np.inf]), MEAN)
+    assert nan.value.argument == "x"
+    with pytest.raises(ShapeError, match="column 2"):
+        ctrl.act(np.zeros(1), MEAN[:, :2])
+    assert ctrl.timings["solve"] == [] and ctrl.forecast is None  # nothing was solved
+    u = ctrl.act(np.zeros(1), MEAN)
+    assert u.shape == (1,) and ctrl.forecast is MEAN
 
 
 def test_missing_do_mpc_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:

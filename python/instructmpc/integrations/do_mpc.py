@@ -23,6 +23,7 @@ them the first use raises :class:`MissingDependencyError` naming the ``do-mpc`` 
 from __future__ import annotations
 
 import importlib
+import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, Literal
@@ -30,7 +31,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..errors import InstructMPCError, InvalidArgumentError, ShapeError, check_int, check_real
+from ..errors import InstructMPCError, InvalidArgumentError, NonFiniteError, ShapeError, check_int, check_real
 from ..loop.forecast import Forecast
 
 __all__ = [
@@ -110,8 +111,9 @@ def _as_rows(forecast: ForecastLike, argument: str) -> NDArray[np.float64] | Non
         raise InvalidArgumentError(argument, f"expected an im.Forecast or an (h, n) array: {exc}") from None
     if arr.ndim != 2:
         raise ShapeError(argument, f"the forecast must have shape (h, n), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise InvalidArgumentError(argument, "the forecast holds NaN or infinity")
+    bad = np.flatnonzero(~np.isfinite(arr))
+    if bad.size:
+        raise NonFiniteError(argument, "the forecast holds NaN or infinity", int(bad[0]))
     return arr
 
 
@@ -209,7 +211,8 @@ def fill_tvp_template(
 
     Raises:
         InvalidArgumentError: not a tvp template, an unknown tvp name, a negative column, a bad
-            ``beyond``, a forecast holding NaN or infinity.
+            ``beyond``.
+        NonFiniteError: a forecast holding NaN or infinity.
         ShapeError: a forecast that is not ``(h, n)``, a column past ``n``, a tvp given the wrong
             number of columns, ``h < n_horizon + 1`` with ``beyond="error"``.
     """
@@ -478,9 +481,6 @@ class ForecastMPC:
         branches: ScenarioBranches | None = None,
         parameters: Mapping[str, ArrayLike] | None = None,
     ) -> None:
-        import time
-
-        self._clock = time.perf_counter
         self.mpc = mpc
         self.horizon = int(mpc.settings.n_horizon)
         self.forecast: ForecastLike = None
@@ -513,7 +513,7 @@ class ForecastMPC:
         mpc.set_tvp_fun(self._tvp_fun)
 
     def _tvp_fun(self, t_now: Any) -> Any:
-        start = self._clock()
+        start = time.perf_counter()
         if self._extra is not None:
             self._extra(_seconds(t_now), self._template)
         if self._layout is not None:
@@ -523,7 +523,7 @@ class ForecastMPC:
             idx, vals = self.branches.values(self.forecast, self._entries)
             self.branches.last_branches = idx
             self._branch_layout.write(self._template, vals.reshape(self._entries, -1))
-        self._bridge_seconds += self._clock() - start
+        self._bridge_seconds += time.perf_counter() - start
         return self._template
 
     def act(self, x: ArrayLike, forecast: ForecastLike) -> NDArray[np.float64]:
@@ -536,15 +536,28 @@ class ForecastMPC:
 
         Returns:
             ``(n_u,)`` the first control of the MPC's plan.
+
+        Raises:
+            ShapeError: ``x`` of the wrong size, a forecast of the wrong shape (see
+                :func:`fill_tvp_template`).
+            NonFiniteError: NaN or infinity in ``x`` or the forecast.
+            InvalidArgumentError: with ``branches``, a forecast that is not an ``im.Forecast``.
         """
         if self.branches is not None and forecast is not None and not isinstance(forecast, Forecast):
             raise InvalidArgumentError("forecast", "multi-stage branches need an im.Forecast (its scenarios)")
+        if self._layout is not None:  # a bad forecast fails here, before do-mpc's step starts
+            self._layout.values(_as_rows(forecast, "forecast"), "forecast")
         xa = np.asarray(x, dtype=np.float64).reshape(-1, 1)
+        if xa.shape[0] != int(self.mpc.model.n_x):
+            raise ShapeError("x", f"expected {int(self.mpc.model.n_x)} state value(s), got {xa.shape[0]}")
+        bad = np.flatnonzero(~np.isfinite(xa))
+        if bad.size:
+            raise NonFiniteError("x", "the state holds NaN or infinity", int(bad[0]))
         self.forecast = forecast
         self._bridge_seconds = 0.0
-        start = self._clock()
+        start = time.perf_counter()
         u = self.mpc.make_step(xa)
-        total = self._clock() - start
+        total = time.perf_counter() - start
         self.timings["bridge"].append(self._bridge_seconds)
         self.timings["solve"].append(total - self._bridge_seconds)
         return np.asarray(u, dtype=np.float64).ravel()
