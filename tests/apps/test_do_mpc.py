@@ -337,22 +337,36 @@ def _table(doc: str, after: str) -> dict[str, list[str]]:
     return rows
 
 
+def _csv_rows(path: Path) -> dict[str, dict[str, str]]:
+    lines = [r.split(",") for r in path.read_text().splitlines()]
+    return {r[0]: dict(zip(lines[0], r, strict=True)) for r in lines[1:]}
+
+
+def _check_quoted(table: dict[str, list[str]], csv: dict[str, dict[str, str]], columns: tuple[str, ...]) -> None:
+    """Every cell of the doc's table is the CSV's value at the doc's precision."""
+    assert set(table) == set(csv)
+    for method, cells in table.items():
+        for col, cell in zip(columns, cells, strict=True):
+            digits = len(cell.split(".")[1]) if "." in cell else 0
+            assert float(cell) == round(float(csv[method][col]), digits), (method, col, cell, csv[method][col])
+
+
 def test_the_docs_quote_the_committed_results() -> None:
     doc = (ROOT / "docs" / "do-mpc.md").read_text()
-    csv = [r.split(",") for r in (ROOT / "results" / "do-mpc" / "summary.csv").read_text().splitlines()]
-    head = csv[0]
-    table = _table(doc, "**Committed run**")
-    assert set(table) == {r[0] for r in csv[1:]}
-    for r in csv[1:]:
-        row = dict(zip(head, r, strict=True))
-        quoted = table[row["method"]]
-        for col, cell in zip(
-            ("cost", "cost_vs_zero", "bridge_ms_per_step", "solve_ms_per_step", "l2d_ms_per_step"), quoted, strict=True
-        ):
-            digits = len(cell.split(".")[1]) if "." in cell else 0
-            assert float(cell) == round(float(row[col]), digits), (row["method"], col, cell, row[col])
-    cost = {r[0]: float(r[head.index("cost")]) for r in csv[1:]}
-    assert cost["l2d"] < cost["zero"]  # the committed run meets the target
+    res = ROOT / "results" / "do-mpc"
+    main = _csv_rows(res / "summary.csv")
+    cols = ("cost", "cost_vs_zero", "bridge_ms_per_step", "solve_ms_per_step", "l2d_ms_per_step")
+    _check_quoted(_table(doc, "**Committed run**"), main, cols)
+    assert float(main["l2d"]["cost"]) < float(main["zero"]["cost"])  # the committed run meets the target
+    _check_quoted(_table(doc, "**A finer scenario set"), _csv_rows(res / "phases" / "summary.csv"), cols[:2])
+    for sub, pct in (("", 92), ("phases", 50)):  # the reader accuracies quoted in the text
+        assert round(100 * float(_csv_rows(res / sub / "reader.csv")["all"]["read_right"])) == pct
+        assert f"{pct} %" in doc
+    p_true = float(_csv_rows(res / "reader.csv")["all"]["mean_p_true"])
+    assert f"mean `p` of the true scenario {p_true:.2f}" in doc
+    episodes = [r.split(",") for r in (res / "episodes.csv").read_text().splitlines()]
+    l2d, zero = episodes[0].index("l2d"), episodes[0].index("zero")
+    assert all(float(r[l2d]) < float(r[zero]) for r in episodes[1:])  # "every episode"
 
 
 # -- the example, with the bundled model ---------------------------------------------------------
