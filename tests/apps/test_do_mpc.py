@@ -283,7 +283,7 @@ def test_act_checks_the_state_and_the_forecast_before_the_solve(dm: Any) -> None
 
 def test_missing_do_mpc_names_the_extra(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "do_mpc", None)  # what an environment without do-mpc looks like
-    with pytest.raises(bridge.MissingDependencyError, match=r"instructmpc\[do-mpc\]") as info:
+    with pytest.raises(bridge.MissingExtraError, match=r"instructmpc\[do-mpc\]") as info:
         bridge.import_do_mpc()
     assert isinstance(info.value, ImportError) and isinstance(info.value, im.InstructMPCError)
 

@@ -17,7 +17,7 @@ the disturbance of step ``t + j``. This module puts one into the other:
   forecast's most probable scenarios (each branch follows one scenario's whole trajectory).
 
 do-mpc (and CasADi) are imported on first use, so ``import instructmpc`` stays fast; without
-them the first use raises :class:`MissingDependencyError` naming the ``do-mpc`` extra.
+them the first use raises :class:`MissingExtraError` naming the ``do-mpc`` extra.
 """
 
 from __future__ import annotations
@@ -31,12 +31,11 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..errors import InstructMPCError, InvalidArgumentError, NonFiniteError, ShapeError, check_int, check_real
+from ..errors import InvalidArgumentError, MissingExtraError, NonFiniteError, ShapeError, check_int, check_real
 from ..loop.forecast import Forecast
 
 __all__ = [
     "ForecastMPC",
-    "MissingDependencyError",
     "ScenarioBranches",
     "fill_tvp_template",
     "import_do_mpc",
@@ -51,11 +50,6 @@ BranchRule = Literal["top", "proportional"]
 ForecastLike = Forecast | ArrayLike | None
 
 
-class MissingDependencyError(InstructMPCError, ImportError):
-    """An optional dependency is not installed: ``MissingDependencyError(argument, message)``,
-    the message names the extra to install (``pip install 'instructmpc[do-mpc]'``)."""
-
-
 def import_do_mpc() -> Any:
     """The ``do_mpc`` module, imported on first use.
 
@@ -63,7 +57,7 @@ def import_do_mpc() -> Any:
     use; those two warnings are silenced, any other passes.
 
     Raises:
-        MissingDependencyError: do-mpc or CasADi is not installed.
+        MissingExtraError: do-mpc or CasADi is not installed.
     """
     try:
         with warnings.catch_warnings():
@@ -72,10 +66,8 @@ def import_do_mpc() -> Any:
             )
             return importlib.import_module("do_mpc")
     except ImportError as exc:
-        raise MissingDependencyError(
-            "do_mpc",
-            f"the do-mpc bridge needs do-mpc and CasADi ({exc}); install them with `pip install 'instructmpc[do-mpc]'`",
-        ) from exc
+        missing = (exc.name or "do_mpc").split(".")[0] if isinstance(exc, ModuleNotFoundError) else "do_mpc"
+        raise MissingExtraError(missing, "do-mpc") from exc
 
 
 def _casadi() -> Any:
