@@ -72,7 +72,7 @@ from .rundir import MemoryRunDir, RunStorage
 from .steps import RevealedWindow, StepRecord
 from .steps_rule import DelayedStep, StepRule, check_g0, check_step_rule
 
-__all__ = ["GATE_FILE", "GateLoss", "TrustGate", "attach_gate"]
+__all__ = ["GATE_FILE", "RUN_FILES", "GateLoss", "TrustGate"]
 
 #: The file a TrustGate's state is saved to, in the run directory.
 GATE_FILE = "gate.npz"
@@ -80,7 +80,7 @@ GateLoss = Literal["tailored", "mse"]
 _FORMAT = "instructmpc.gate/1"
 # the files a loop leaves in its run directory (rundir.py's layout): a directory holding one of
 # them and no gate.npz was made without a gate
-_RUN_FILES = ("loop.json", HEAD_FILE)
+RUN_FILES = ("loop.json", HEAD_FILE)
 
 
 @dataclass
@@ -490,37 +490,3 @@ class TrustGate:
 
     def _save(self) -> None:
         self._run.save_arrays(GATE_FILE, self.state())
-
-
-def attach_gate(gate: object, run: RunStorage, controller: object, l2d: object, k: int, n: int) -> TrustGate | None:
-    """The loop's ``gate=`` argument, checked against the run directory and attached.
-
-    Args:
-        gate: ``None`` or a :class:`TrustGate`.
-        run: the loop's run storage, not opened by any learner yet.
-        controller, l2d, k, n: as :meth:`TrustGate.attach`.
-
-    Returns:
-        the gate (the loop's last learner), or ``None``.
-
-    Raises:
-        InvalidArgumentError (``gate``): not a TrustGate; see :meth:`TrustGate.attach`.
-        RunDirMismatchError (``gate``): the run directory was made with a gate and none is given,
-            or without one and one is given.
-    """
-    if gate is not None and not isinstance(gate, TrustGate):
-        raise InvalidArgumentError("gate", f"expected a TrustGate or None, got {type(gate).__name__}")
-    path = run.path
-    if path is not None:
-        has_gate = (path / GATE_FILE).exists()
-        if gate is None and has_gate:
-            raise RunDirMismatchError(
-                "gate", f"{path} was made with a TrustGate ({GATE_FILE}); pass gate=TrustGate(<its settings>)"
-            )
-        if gate is not None and not has_gate and any((path / f).exists() for f in _RUN_FILES):
-            raise RunDirMismatchError(
-                "gate", f"{path} was made without a gate; reopen it without gate=, or use a new run_dir for a gated run"
-            )
-    if gate is not None:
-        gate.attach(controller, l2d, k, n)
-    return gate

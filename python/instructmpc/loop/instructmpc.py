@@ -20,14 +20,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .._core import LqMpc
-from ..errors import InvalidArgumentError, LoopInputError, LoopStateError, check_int
+from ..errors import InvalidArgumentError, LoopInputError, LoopStateError, RunDirMismatchError, check_int
 from ..finetune.dpo import DpoSettings
 from ..finetune.pairs import PreferencePair
 from ..l2d.backend import ScoringBackend, require_trainable
 from .dpo_learner import DpoLearner, DpoLearnerSettings, PairRule, Training
 from .forecast import Forecast
 from .forecasters import HeadForecaster, L2DLike, make_forecaster
-from .gate import TrustGate, attach_gate
+from .gate import GATE_FILE, RUN_FILES, TrustGate
 from .head_learner import HeadLearner
 from .learner import Learner
 from .rundir import MemoryRunDir, RunDir, RunStorage
@@ -331,3 +331,37 @@ def _vector(v: object, name: str, n: int | None) -> NDArray[np.float64]:
     if not np.all(np.isfinite(a)):
         raise LoopInputError(name, "contains NaN or infinity")
     return a
+
+
+def attach_gate(gate: object, run: RunStorage, controller: object, l2d: object, k: int, n: int) -> TrustGate | None:
+    """The loop's ``gate=`` argument, checked against the run directory and attached.
+
+    Args:
+        gate: ``None`` or a :class:`TrustGate`.
+        run: the loop's run storage, not opened by any learner yet.
+        controller, l2d, k, n: as :meth:`TrustGate.attach`.
+
+    Returns:
+        the gate (the loop's last learner), or ``None``.
+
+    Raises:
+        InvalidArgumentError (``gate``): not a TrustGate; see :meth:`TrustGate.attach`.
+        RunDirMismatchError (``gate``): the run directory was made with a gate and none is given,
+            or without one and one is given.
+    """
+    if gate is not None and not isinstance(gate, TrustGate):
+        raise InvalidArgumentError("gate", f"expected a TrustGate or None, got {type(gate).__name__}")
+    path = run.path
+    if path is not None:
+        has_gate = (path / GATE_FILE).exists()
+        if gate is None and has_gate:
+            raise RunDirMismatchError(
+                "gate", f"{path} was made with a TrustGate ({GATE_FILE}); pass gate=TrustGate(<its settings>)"
+            )
+        if gate is not None and not has_gate and any((path / f).exists() for f in RUN_FILES):
+            raise RunDirMismatchError(
+                "gate", f"{path} was made without a gate; reopen it without gate=, or use a new run_dir for a gated run"
+            )
+    if gate is not None:
+        gate.attach(controller, l2d, k, n)
+    return gate

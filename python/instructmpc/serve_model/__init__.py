@@ -22,13 +22,13 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import IO, Any
 
-from ._durable import publish, temp_sibling
-from .l2d.errors import InvalidArgumentError
+from .._durable import publish, temp_sibling
+from ..errors import InvalidArgumentError
+from .foreground import quote_arg, run_foreground
 
 __all__ = [
     "LlamaServerProcess",
@@ -95,13 +95,13 @@ class ServeSettings:
 
 def _model_path(model: str | None, dequantize: bool = False) -> str:
     if model is None:
-        from .l2d.hf import bundled_gguf_path
+        from ..l2d.hf import bundled_gguf_path
 
         path = bundled_gguf_path()
     else:
         path = Path(model).expanduser()
         if path.suffix != ".gguf" or not path.is_file():
-            from .l2d.errors import ModelLoadError
+            from ..l2d.errors import ModelLoadError
 
             raise ModelLoadError(str(path), "the server needs an existing .gguf model file", argument="model")
     return str(dequantized_gguf(path) if dequantize else path)
@@ -123,8 +123,8 @@ def dequantized_gguf(src: str | os.PathLike[str], dst: str | os.PathLike[str] | 
     from gguf import GGMLQuantizationType, GGUFReader, GGUFValueType, GGUFWriter, LlamaFileType
     from gguf.quants import dequantize
 
-    from .l2d.errors import ModelLoadError
-    from .l2d.hf import cache_dir
+    from ..l2d.errors import ModelLoadError
+    from ..l2d.hf import cache_dir
 
     src = Path(src)
     st = src.stat()
@@ -186,7 +186,7 @@ def server_command(settings: ServeSettings) -> list[str]:
 
 def _require_llama_cpp() -> None:
     if importlib.util.find_spec("llama_cpp") is None:
-        from .l2d.errors import ModelLoadError
+        from ..l2d.errors import ModelLoadError
 
         raise ModelLoadError(
             "llama_cpp",
@@ -248,7 +248,7 @@ class LlamaServerProcess:
             ModelLoadError: llama-cpp-python is missing, or the model file is.
             ServerStartError: the server exited, or did not answer within ``ready_timeout``.
         """
-        from .errors import ServerStartError
+        from ..errors import ServerStartError
 
         if self._proc is not None and self._proc.poll() is None:
             return self
@@ -373,10 +373,10 @@ def bench(n_contexts: int = 64, *, threads: int | None = 2, concurrency: int = 4
     """
     import numpy as np
 
-    from .experiments.robot import application as R
-    from .l2d.core import LanguageToDistribution
-    from .l2d.hf import HFCausalLMBackend
-    from .l2d.served import ServedBackend, ServedSettings
+    from ..experiments.robot import application as R
+    from ..l2d.core import LanguageToDistribution
+    from ..l2d.hf import HFCausalLMBackend
+    from ..l2d.served import ServedBackend, ServedSettings
 
     if not isinstance(n_contexts, int) or n_contexts < 1:
         raise InvalidArgumentError("bench", f"must be a positive int, got {n_contexts!r}")
@@ -413,7 +413,7 @@ def bench(n_contexts: int = 64, *, threads: int | None = 2, concurrency: int = 4
 
 
 def _run(args: argparse.Namespace) -> int:
-    from .errors import check_real
+    from ..errors import check_real
 
     check_real("stop_timeout", args.stop_timeout, minimum=0.0)  # before anything starts
     if args.bench is not None:
@@ -426,7 +426,7 @@ def _run(args: argparse.Namespace) -> int:
         _require_llama_cpp()
     lora = args.lora
     if lora is not None and Path(lora).is_dir():
-        from .l2d.served.gguf_lora import convert_lora_to_gguf
+        from ..l2d.served.gguf_lora import convert_lora_to_gguf
 
         lora = str(convert_lora_to_gguf(lora))
     settings = ServeSettings(
@@ -440,99 +440,10 @@ def _run(args: argparse.Namespace) -> int:
     )
     cmd = server_command(settings)
     if args.print_command:
-        print(" ".join(_quote(c) for c in cmd))
+        print(" ".join(quote_arg(c) for c in cmd))
         return 0
     return run_foreground(cmd, banner=f"serving {cmd[4]} at {settings.url}", stop_timeout=args.stop_timeout)
 
 
 # Signals that stop the foreground server: a service manager or `kill` (TERM), Ctrl-C (INT),
 # a closed terminal (HUP). The child runs in its own session, so each reaches it once, from here.
-_STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
-
-
-def run_foreground(cmd: list[str], *, banner: str = "", stop_timeout: float = 10.0) -> int:
-    """Run ``cmd`` (the server) as a child until it exits or this process is told to stop.
-
-    SIGTERM, SIGINT and SIGHUP sent to this process are forwarded to the child's process group
-    (its own session); the child then has ``stop_timeout`` seconds to exit before it is killed
-    (SIGKILL). On Linux the child also gets SIGTERM if this process dies without a chance to
-    forward anything (SIGKILL, a crash), so the server never outlives its command and keeps the
-    port. ``banner`` (with the child's pid appended) is printed to stderr once it runs.
-
-    Call it from the main thread of a process without other threads (it installs signal
-    handlers, and arms the parent-death signal between fork and exec).
-
-    Returns:
-        ``128 + N`` when signal N stopped it (the shell's convention: 143 for SIGTERM, 130 for
-        Ctrl-C); otherwise the child's exit code (``128 + N`` if signal N killed it).
-    """
-    from .errors import check_real
-
-    stop_timeout = check_real("stop_timeout", stop_timeout, minimum=0.0)
-    received: list[int] = []
-    proc: subprocess.Popen[bytes] | None = None
-
-    def forward(signum: int, _frame: object) -> None:
-        received.append(signum)
-        if proc is not None and proc.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signum)
-
-    previous = {s: signal.signal(s, forward) for s in _STOP_SIGNALS}
-    try:
-        # preexec_fn is unsafe only with other threads running; the command has none
-        arm = _parent_death_signal()
-        proc = subprocess.Popen(cmd, start_new_session=True, preexec_fn=arm)  # noqa: PLW1509
-        if received:  # stopped while the child was being started: it has not seen the signal
-            forward(received[-1], None)
-        if banner:
-            print(f"{banner} (server pid {proc.pid}; Ctrl-C stops)", file=sys.stderr, flush=True)
-        stop_by: float | None = None
-        while True:
-            try:
-                code = proc.wait(timeout=0.2)  # a bounded wait: the handler cannot interrupt wait()
-                break
-            except subprocess.TimeoutExpired:
-                pass
-            if received and stop_by is None:
-                stop_by = time.monotonic() + stop_timeout
-            if stop_by is not None and time.monotonic() > stop_by:
-                print(f"the server did not stop within {stop_timeout:g} s: killing it", file=sys.stderr, flush=True)
-                with contextlib.suppress(ProcessLookupError):
-                    os.killpg(proc.pid, signal.SIGKILL)
-                code = proc.wait()
-                break
-    finally:
-        if proc is not None and proc.poll() is None:  # an exception here: do not leave it running
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-        for s, handler in previous.items():
-            signal.signal(s, handler)
-    if received:
-        return 128 + received[0]
-    return code if code >= 0 else 128 - code
-
-
-def _parent_death_signal() -> Callable[[], None] | None:
-    """A ``preexec_fn`` that makes the kernel send the child SIGTERM when this process dies
-    (Linux ``prctl(PR_SET_PDEATHSIG)``), or ``None`` elsewhere."""
-    if not sys.platform.startswith("linux"):
-        return None
-    import ctypes
-
-    libc = ctypes.CDLL(None, use_errno=True)  # loaded before the fork: the child only calls it
-    parent = os.getpid()
-
-    def arm() -> None:
-        libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
-        if os.getppid() != parent:  # the parent died before the call: nobody would stop us
-            os._exit(1)
-
-    return arm
-
-
-def _quote(arg: str) -> str:
-    import shlex
-
-    return shlex.quote(arg)
