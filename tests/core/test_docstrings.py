@@ -8,12 +8,12 @@ from __future__ import annotations
 import importlib.util
 import inspect
 import types
-from pathlib import Path
 
 import pytest
 
 import instructmpc as im
 from instructmpc import _core
+from tests.helpers.paths import ROOT
 
 BINDING_CLASSES = [getattr(_core, name) for name in _core.__all__ if isinstance(getattr(_core, name), type)]
 
@@ -56,7 +56,7 @@ def test_methods_document_arguments_shapes_and_errors_at_runtime() -> None:
 
 
 def _stub_sync() -> types.ModuleType:
-    path = Path(__file__).resolve().parents[1] / "scripts" / "sync_core_stub_docs.py"
+    path = ROOT / "scripts" / "sync_core_stub_docs.py"
     spec = importlib.util.spec_from_file_location("sync_core_stub_docs", path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)

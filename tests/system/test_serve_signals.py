@@ -27,8 +27,6 @@ import pytest
 
 from instructmpc.serve_model import free_port
 
-ROOT = Path(__file__).resolve().parents[2]
-
 
 def _in_ci() -> bool:
     return os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
@@ -82,9 +80,8 @@ def _wait(predicate: object, timeout: float, what: str) -> None:
 
 
 def _env() -> dict[str, str]:
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT / "python"), *filter(None, [env.get("PYTHONPATH")])])
-    return env
+    # the child imports the same instructmpc as the tests (the installed wheel, or PYTHONPATH's)
+    return dict(os.environ)
 
 
 @contextlib.contextmanager
