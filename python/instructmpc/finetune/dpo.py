@@ -143,7 +143,9 @@ def dpo_round(
 
     The prompt of a pair is ``l2d.prompt(pair.context)``; completions are the scenario
     candidates (``" " + name``) without the EOS token trl appends (it would dominate a one-word
-    completion). After training the backend's caches are invalidated.
+    completion). After training the backend's caches are invalidated. A channel L2D
+    (``scoring="channel"``) is trained by the ``prompt_shared`` engine on its own scores (see
+    :func:`dpo_round_modules`).
 
     Raises:
         InvalidArgumentError: no pairs, or an ``l2d`` whose backend has no local model
@@ -152,6 +154,14 @@ def dpo_round(
     if len(pairs) == 0:
         raise InvalidArgumentError("pairs", "a DPO round needs at least one preference pair")
     backend = require_trainable(l2d.backend, "l2d")
+    if l2d.scoring == "channel":
+        if settings.engine != "prompt_shared":
+            raise InvalidArgumentError(
+                "engine",
+                "trl's DPOTrainer cannot train the channel reader (a pair there is two prompts and one "
+                "completion); use engine='prompt_shared'",
+            )
+        return _dpo_round_shared(l2d, pairs, settings, round_index, pairs_in_store)
     single = all(len(backend.encode(c)) == 1 for c in l2d.candidates)
     if settings.engine == "prompt_shared" and single:
         return _dpo_round_shared(l2d, pairs, settings, round_index, pairs_in_store)
@@ -254,15 +264,19 @@ def dpo_round_modules(
 ) -> list[DpoMetrics]:
     """One DPO round over several L2D modules that share one model and one LoRA adapter.
 
-    ``parts`` is ``[(module, pairs), ...]``; every module's candidates must be single tokens (the
-    ``prompt_shared`` engine of :class:`DpoSettings`). The optimizer steps go round-robin over
+    ``parts`` is ``[(module, pairs), ...]``; every direct module's candidates must be single
+    tokens (the ``prompt_shared`` engine of :class:`DpoSettings`); channel modules
+    (``scoring="channel"``) may have any names, and the two kinds may be mixed. The optimizer steps go round-robin over
     the modules (``settings.max_steps`` steps per module, one AdamW state), so no module's
     training comes last and overwrites the others' (training them one after the other on the
     shared adapter does: the later module's prompts pull the weights its way).
 
     Loss per pair: ``-log σ(β [(log π(w|x) - log π_ref(w|x)) - (log π(l|x) - log π_ref(l|x))])``,
     the reference being the policy at the start of the round. Token ids are exactly those the
-    scorer uses (prefix and suffix encoded separately), so training and scoring agree.
+    scorer uses (prefix and suffix encoded separately), so training and scoring agree. For a
+    channel module ``log π(s|x)`` is replaced by its channel score ``log π(x | prompt_s)``: the
+    softmax's normaliser and the prior are the same for ``s_w`` and ``s_l`` and cancel in the
+    margin, so the loss trains ``score_{s_w} - score_{s_l}`` (:class:`_ChannelTask`).
 
     Returns one :class:`DpoMetrics` per part, in order.
 
@@ -336,15 +350,28 @@ def dpo_round_modules(
             ri = torch.tensor(r_idx)
             return lp[ri, torch.tensor(w_tok)], lp[ri, torch.tensor(l_tok)]
 
-    tasks = [_Task(m, ps) for m, ps in parts]
+        def compute_ref(self) -> None:
+            """The reference log-probs of every context (call without gradients)."""
+            chunks = []
+            for start in range(0, len(self.contexts), 16):
+                chunks.append(self.last_logprobs(list(range(start, min(start + 16, len(self.contexts))))))
+            self.ref = torch.cat(chunks)
+
+        def terms(self, rows: list[int]) -> tuple[Any, Any, Any, Any]:
+            """Policy (differentiable) and reference log-probs of the chosen and rejected
+            scenarios of the pairs of contexts ``rows``: ``(lw, ll, rw, rl)``, one per pair."""
+            lw, ll = self.pair_terms(rows, self.last_logprobs(rows))
+            rw, rl = self.pair_terms(rows, self.ref[torch.tensor(rows)])
+            return lw, ll, rw, rl
+
+    tasks: list[_Task | _ChannelTask] = [
+        _ChannelTask(m, ps, settings, rng, model) if m.scoring == "channel" else _Task(m, ps) for m, ps in parts
+    ]
     t0 = time.perf_counter()
     model.eval()
     with torch.no_grad():  # reference log-probs: the policy at the start of the round
         for task in tasks:
-            chunks = []
-            for start in range(0, len(task.contexts), 16):
-                chunks.append(task.last_logprobs(list(range(start, min(start + 16, len(task.contexts))))))
-            task.ref = torch.cat(chunks)
+            task.compute_ref()
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=settings.learning_rate, weight_decay=0.0)
     model.train()
@@ -353,8 +380,7 @@ def dpo_round_modules(
         if not task.order:
             task.order = list(rng.permutation(len(task.contexts)))
         rows = [int(task.order.pop()) for _ in range(min(settings.batch_size, len(task.order)))]
-        lw, ll = task.pair_terms(rows, task.last_logprobs(rows))
-        rw_lp, rl_lp = task.pair_terms(rows, task.ref[torch.tensor(rows)])
+        lw, ll, rw_lp, rl_lp = task.terms(rows)
         margin = settings.beta * ((lw - rw_lp) - (ll - rl_lp))
         loss = -torch.nn.functional.logsigmoid(margin).mean()
         opt.zero_grad(set_to_none=True)
@@ -383,6 +409,91 @@ def dpo_round_modules(
         )
         for (_, ps), task, n in zip(parts, tasks, stored, strict=True)
     ]
+
+
+class _ChannelTask:
+    """One channel module's pairs for :func:`dpo_round_modules`: the same interface as its
+    direct ``_Task`` (``contexts``, ``used``, ``order``, ``losses``, ``accs``, :meth:`compute_ref`,
+    :meth:`terms`), with ``log π(s|x)`` replaced by the channel score ``log π(x | prompt_s)``.
+
+    A step's contexts are grouped by scenario: each scenario's prompt that a pair of the step
+    names is run once (differentiable, through
+    :func:`~instructmpc.l2d.channel.prompt_state`), and the contexts that need it are scored after
+    it in one batch (:func:`~instructmpc.l2d.channel.text_logprobs`) — the token ids the scorer
+    uses (:meth:`~instructmpc.l2d.backend.TrainableBackend.encode_suffix` of ``l2d.suffix``).
+    """
+
+    def __init__(
+        self,
+        l2d: LanguageToDistribution,
+        pairs: Sequence[PreferencePair],
+        settings: DpoSettings,
+        rng: np.random.Generator,
+        model: Any,
+    ) -> None:
+        backend = require_trainable(l2d.backend, "parts")
+        idx = rng.permutation(len(pairs))  # as _Task: the same draws for the same round
+        if settings.max_pairs is not None:
+            idx = idx[: settings.max_pairs]
+        self.used = [pairs[i] for i in idx]
+        self.contexts = list(dict.fromkeys(p.context for p in self.used))
+        cpos = {c: i for i, c in enumerate(self.contexts)}
+        sidx = {n: j for j, n in enumerate(l2d.names)}
+        #: per context, its pairs as (chosen, rejected) scenario indices
+        self.by_ctx: list[list[tuple[int, int]]] = [[] for _ in self.contexts]
+        for p in self.used:
+            self.by_ctx[cpos[p.context]].append((sidx[p.chosen], sidx[p.rejected]))
+        self.prompt_ids = [backend.encode(pr) for pr in l2d.channel_prompts]
+        self.text_ids = [backend.encode_suffix(l2d.suffix(c)) for c in self.contexts]
+        self.backend = backend
+        self.model = model
+        self.batch = max(1, int(getattr(backend, "batch_size", 16)))
+        self.order: list[int] = []
+        self.losses: list[float] = []
+        self.accs: list[float] = []
+        self.ref: dict[tuple[int, int], float] = {}
+
+    def scores(self, rows: Sequence[int]) -> dict[tuple[int, int], Any]:
+        """``{(scenario, context): log π(context | prompt_scenario)}`` for every pair of the
+        contexts ``rows`` (0-d tensors, differentiable when gradients are enabled)."""
+        from ..l2d.channel import prompt_state, text_logprobs
+
+        need: dict[int, list[int]] = {}
+        for r in rows:
+            for w, l_ in self.by_ctx[r]:
+                for s in (w, l_):
+                    if r not in need.setdefault(s, []):
+                        need[s].append(r)
+        out: dict[tuple[int, int], Any] = {}
+        b = self.backend
+        for s, ctx_rows in sorted(need.items()):
+            state = prompt_state(self.model, self.prompt_ids[s])
+            for start in range(0, len(ctx_rows), self.batch):
+                chunk = ctx_rows[start : start + self.batch]
+                lp = text_logprobs(
+                    self.model, state, [self.text_ids[r] for r in chunk], pad_id=b.pad_id, cache_kwarg=b.cache_kwarg
+                )
+                for i, r in enumerate(chunk):
+                    out[(s, r)] = lp[i]
+        return out
+
+    def compute_ref(self) -> None:
+        """The reference scores of every pair (call without gradients)."""
+        rows = list(range(len(self.contexts)))
+        self.ref = {key: float(v) for key, v in self.scores(rows).items()}
+
+    def terms(self, rows: list[int]) -> tuple[Any, Any, Any, Any]:
+        """Policy (differentiable) and reference scores of the chosen and rejected scenarios of
+        the pairs of contexts ``rows``: ``(lw, ll, rw, rl)``, one per pair."""
+        import torch
+
+        sc = self.scores(rows)
+        keys = [(w, l_, r) for r in rows for w, l_ in self.by_ctx[r]]
+        lw = torch.stack([sc[(w, r)] for w, _, r in keys])
+        ll = torch.stack([sc[(l_, r)] for _, l_, r in keys])
+        rw = torch.tensor([self.ref[(w, r)] for w, _, r in keys])
+        rl = torch.tensor([self.ref[(l_, r)] for _, l_, r in keys])
+        return lw, ll, rw, rl
 
 
 def save_adapter(backend: TrainableBackend, directory: str | os.PathLike[str], metadata: dict[str, Any]) -> Path:

@@ -10,6 +10,8 @@ Capabilities beyond scoring are protocols of their own, checked with ``isinstanc
 methods and plain attributes only, so a check never contacts a server):
 
 * :class:`HiddenStateBackend`: final hidden states, for language-model features;
+* :class:`ChannelBackend`: log-probabilities of whole texts after prompts, for the channel
+  reader (``scoring="channel"``, :mod:`instructmpc.l2d.channel`);
 * :class:`TrainableBackend`: a local model DPO can train (the Hugging Face backend);
 * :class:`AdapterTarget`: a model on a server that takes a fine-tuned adapter
   (:func:`is_served`).
@@ -32,6 +34,7 @@ from ..errors import InvalidArgumentError
 __all__ = [
     "AdapterTarget",
     "BackendHolder",
+    "ChannelBackend",
     "HiddenStateBackend",
     "ScoringBackend",
     "TrainableBackend",
@@ -77,6 +80,26 @@ class HiddenStateBackend(Protocol):
     def hidden_states(self, prefix: str, suffixes: Sequence[str]) -> NDArray[np.float64]:
         """``(B, d_model)`` float64: the final hidden state at the last token of each prompt
         ``prefix + suffixes[i]`` (unitless)."""
+        ...
+
+
+@runtime_checkable
+class ChannelBackend(Protocol):
+    """A backend that scores whole texts after prompts (the channel reader's
+    ``log p(context | prompt_s)``; :mod:`instructmpc.l2d.channel`)."""
+
+    def score_texts(self, prompts: Sequence[str], texts: Sequence[str]) -> NDArray[np.float64]:
+        """Log-probabilities of each text after each prompt.
+
+        Args:
+            prompts: ``P`` prompts (one per scenario), each non-empty.
+            texts: ``B`` texts (``" " + context``); text ``b`` follows prompt ``p`` directly,
+                the two encoded separately.
+
+        Returns:
+            ``(B, P)`` float64: ``[b, p] = log p(texts[b] | prompts[p])``, the sum of the log-
+            probabilities of the text's tokens (finite, <= 0).
+        """
         ...
 
 

@@ -13,7 +13,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .backend import HiddenStateBackend, ScoringBackend, fails_loudly, resolve_backend
+from .backend import ChannelBackend, HiddenStateBackend, ScoringBackend, fails_loudly, resolve_backend
+from .channel import channel_prompt, check_descriptions
 from .errors import InvalidArgumentError, ScoringError, ScoringFallbackWarning
 from .scenarios import ScenarioLibrary, as_trajectories
 
@@ -47,7 +48,19 @@ class LanguageToDistribution:
         Given the current context: {c}, the expected scenario is
 
     and the score of scenario ``s`` is the LM's log-probability of the continuation ``" " + s``
-    (sum over tokens if several); a softmax over scenarios gives ``p(s|c)``.
+    (sum over tokens if several); a softmax over scenarios gives ``p(s|c)``. This is the
+    ``"direct"`` reader (the default).
+
+    The ``"channel"`` reader (noisy channel, Min et al. 2022; :mod:`instructmpc.l2d.channel`)
+    states each scenario in words and scores the context instead: ``score_s = log p(" " + c |
+    prompt_s)`` with one prompt per scenario (:attr:`channel_prompts`)::
+
+        {task}.\n
+        The expected scenario is {name}: {description}.\n
+        The current context:
+
+    and ``p(s|c) ∝ exp(score_s) · prior_s``. It costs about ``S`` times the direct reader's
+    forward work (the context runs once after each scenario's prompt), see ``docs/reading.md``.
 
     Args:
         scenarios: ``{name: (k, n) trajectory}`` or a :class:`ScenarioLibrary`; columns of
@@ -74,7 +87,21 @@ class LanguageToDistribution:
             It applies to the base model only: once the backend's weights change (a DPO round,
             a loaded adapter), the scores are used as they are, since DPO learns the bias from
             the pairs and dividing the tuned model by its own content-free probabilities would
-            undo what it learned (e.g. that "nothing to report" means calm).
+            undo what it learned (e.g. that "nothing to report" means calm). In channel mode
+            the mean is taken over the likelihoods (``softmax(score(content-free))``, without
+            the prior), so the prior survives calibration.
+        scoring: ``"direct"`` (default) or ``"channel"`` (see above). Part of the L2D's
+            identity: :attr:`prefix`, which a run directory fingerprints, differs between them.
+        descriptions: channel mode only: ``{name: text}`` stating each scenario (e.g.
+            ``"a gust from the north hits the robot at this step"``); default: the
+            :class:`ScenarioLibrary`'s ``descriptions``. Every scenario needs one.
+        prior: channel mode only: ``"uniform"`` (default) or ``"counts"`` (``prior_s`` ∝ the
+            library's ``counts``, how many historical windows each scenario was estimated from).
+
+    Raises:
+        InvalidArgumentError: naming the argument; among others ``descriptions`` when a scenario
+            has none in channel mode, ``prior`` when ``"counts"`` has no counts to read, and
+            ``scoring`` when the backend cannot score texts (:class:`ChannelBackend`).
     """
 
     def __init__(
@@ -90,6 +117,9 @@ class LanguageToDistribution:
         fallback: Literal["uniform", "safe", "last_good"] = "uniform",
         safe_scenario: str | None = None,
         calibration: Sequence[str] = (),
+        scoring: Literal["direct", "channel"] = "direct",
+        descriptions: Mapping[str, str] | None = None,
+        prior: Literal["uniform", "counts"] = "uniform",
     ) -> None:
         if isinstance(scenarios, ScenarioLibrary):
             self.names: tuple[str, ...] = scenarios.names
@@ -124,7 +154,15 @@ class LanguageToDistribution:
         self.safe_scenario = safe_scenario
         self.cache_size = cache_size
         self.candidates: tuple[str, ...] = tuple(" " + n.strip() for n in self.names)
+        library = scenarios if isinstance(scenarios, ScenarioLibrary) else None
+        self._init_reader(scoring, descriptions, prior, library)
         self.backend: ScoringBackend = resolve_backend(model, batch_size=batch_size)
+        if self.scoring == "channel" and not isinstance(self.backend, ChannelBackend):
+            raise InvalidArgumentError(
+                "scoring",
+                f"scoring='channel' needs a backend that scores texts (ChannelBackend: a local Hugging Face "
+                f"model, or a served one); {type(self.backend).__name__} only scores candidates",
+            )
         self._cache: OrderedDict[tuple[int, str], NDArray[np.float64]] = OrderedDict()
         # (backend version, context) -> (d_model,) final hidden state; views share it too
         self._hidden_cache: OrderedDict[tuple[int, str], NDArray[np.float64]] = OrderedDict()
@@ -133,13 +171,70 @@ class LanguageToDistribution:
         self._last_good: NDArray[np.float64] | None = None
         self.stats = {"scored": 0, "cache_hits": 0, "fallbacks": 0, "hidden_computed": 0, "hidden_cache_hits": 0}
 
+    def _init_reader(
+        self,
+        scoring: str,
+        descriptions: Mapping[str, str] | None,
+        prior: str,
+        library: ScenarioLibrary | None,
+    ) -> None:
+        """Check and set :attr:`scoring`, :attr:`descriptions`, :attr:`prior` and the channel
+        prompts (after :attr:`task`, :attr:`examples` and :attr:`names`)."""
+        if scoring not in ("direct", "channel"):
+            raise InvalidArgumentError("scoring", f"must be 'direct' or 'channel', got {scoring!r}")
+        if prior not in ("uniform", "counts"):
+            raise InvalidArgumentError("prior", f"must be 'uniform' or 'counts', got {prior!r}")
+        #: ``"direct"`` or ``"channel"``: how contexts are read (part of :attr:`prefix`)
+        self.scoring: str = scoring
+        #: ``"uniform"`` or ``"counts"``: the channel reader's scenario prior
+        self.prior: str = prior
+        self._log_prior: NDArray[np.float64] = np.zeros(len(self.names))
+        #: the channel reader's ``{name: description}`` (empty for the direct reader)
+        self.descriptions: dict[str, str] = {}
+        #: the channel reader's prompts, one per scenario in :attr:`names` order (``()``: direct)
+        self.channel_prompts: tuple[str, ...] = ()
+        if scoring == "direct":
+            if descriptions is not None:
+                raise InvalidArgumentError("descriptions", "are only used with scoring='channel'")
+            if prior != "uniform":
+                raise InvalidArgumentError(
+                    "prior", "is only used with scoring='channel' (a direct reader's scores are p(s|c))"
+                )
+            return
+        given: Mapping[str, str] | None = descriptions
+        if given is None:
+            if library is None:
+                raise InvalidArgumentError(
+                    "descriptions",
+                    "scoring='channel' needs descriptions={name: text} or a ScenarioLibrary with descriptions",
+                )
+            given = library.descriptions
+        checked = check_descriptions(self.names, given)
+        self.descriptions = {n: sanitize_context(t, 10_000).rstrip(".") for n, t in checked.items()}
+        if prior == "counts":
+            counts = None if library is None else np.asarray(library.counts, dtype=np.float64)
+            if counts is None or not counts.any():
+                raise InvalidArgumentError(
+                    "prior",
+                    "prior='counts' needs a ScenarioLibrary that keeps per-scenario counts "
+                    "(ScenarioLibrary.from_windows); these scenarios have none",
+                )
+            if (counts <= 0).any():
+                zero = [n for n, c in zip(self.names, counts, strict=True) if c <= 0]
+                raise InvalidArgumentError(
+                    "prior", f"scenarios {zero} have count 0: prior='counts' would rule them out"
+                )
+            self._log_prior = np.log(counts / counts.sum())
+        self.channel_prompts = tuple(channel_prompt(self.task, n, self.descriptions, self.examples) for n in self.names)
+
     # -- prompt ---------------------------------------------------------------------------
     _QUERY_HEAD = "Given the current context:"
     _QUERY_TAIL = ", the expected scenario is"
 
     @property
-    def prefix(self) -> str:
-        """The prompt part shared by every context: task, few-shot examples, query head.
+    def direct_prefix(self) -> str:
+        """The direct reader's prompt part shared by every context: task, few-shot examples,
+        query head (hidden states read this prompt in both modes).
 
         Its KV cache is computed once and reused for every context.
         """
@@ -148,17 +243,63 @@ class LanguageToDistribution:
         lines.append(self._QUERY_HEAD)
         return "\n".join(lines)
 
-    def _query(self, context: str) -> str:
-        """The context-specific end of the prompt for an already sanitized context."""
+    @property
+    def prefix(self) -> str:
+        """What the scores depend on besides the context: its prompt identity.
+
+        Direct reader: :attr:`direct_prefix`, the prompt part shared by every context. Channel
+        reader: the scenario prompts (:attr:`channel_prompts`), joined by blank lines, and a
+        last line naming the reader and its prior; it is never sent as one prompt, but a run
+        directory's fingerprint hashes it, so a run of one reader cannot resume as the other
+        (an old run directory, which stored the direct prefix, reads as direct).
+        """
+        if self.scoring == "direct":
+            return self.direct_prefix
+        if self.prior == "counts":
+            prior = "counts " + ",".join(f"{p:.6g}" for p in np.exp(self._log_prior))
+        else:
+            prior = "uniform"
+        return "\n\n".join([*self.channel_prompts, f"[scoring=channel prior={prior}]"])
+
+    def _direct_query(self, context: str) -> str:
+        """The direct prompt's context-specific end for an already sanitized context."""
         return f" {context}{self._QUERY_TAIL}"
 
+    def _query(self, context: str) -> str:
+        """What is sent after the prompt for an already sanitized context: the direct prompt's
+        end, or the channel reader's scored text ``" " + context``."""
+        return f" {context}" if self.scoring == "channel" else self._direct_query(context)
+
     def suffix(self, context: str) -> str:
-        """The context-specific end of the prompt (after sanitizing)."""
+        """The context-specific end of the prompt (after sanitizing); for the channel reader,
+        the text scored after each scenario's prompt."""
         return self._query(sanitize_context(context, self.max_context_chars))
 
     def prompt(self, context: str) -> str:
-        """The full prompt for ``context`` (what the LM sees; DPO trains on the same text)."""
+        """The full prompt for ``context`` (what the LM sees; DPO trains on the same text).
+
+        Raises:
+            InvalidArgumentError: for the channel reader, which has one prompt per scenario
+                (:meth:`channel_prompt` ``+`` :meth:`suffix`).
+        """
+        if self.scoring == "channel":
+            raise InvalidArgumentError(
+                "scoring", "a channel L2D has one prompt per scenario: channel_prompt(name) + suffix(context)"
+            )
         return self.prefix + self.suffix(context)
+
+    def channel_prompt(self, name: str) -> str:
+        """The channel reader's prompt of scenario ``name`` (the context is scored after it).
+
+        Raises:
+            InvalidArgumentError: an unknown name, or a direct L2D (``argument="scoring"``).
+        """
+        if self.scoring != "channel":
+            raise InvalidArgumentError("scoring", "only a channel L2D has per-scenario prompts")
+        try:
+            return self.channel_prompts[self.names.index(name)]
+        except ValueError:
+            raise InvalidArgumentError("name", f"unknown scenario {name!r}") from None
 
     def candidate(self, name: str) -> str:
         """The continuation scored for scenario ``name`` (``" " + name``)."""
@@ -190,8 +331,20 @@ class LanguageToDistribution:
         return np.full(len(self.names), 1.0 / len(self.names))
 
     def logits(self, contexts: Sequence[str]) -> NDArray[np.float64]:
-        """Raw ``(B, S)`` candidate log-probabilities from the backend (no cache, no fallback)."""
-        ctx = self._check_contexts(contexts)
+        """Raw ``(B, S)`` scores from the backend (no cache, no fallback, no prior): candidate
+        log-probabilities (direct) or ``log p(context | prompt_s)`` (channel)."""
+        return self._raw_scores(self._check_contexts(contexts))
+
+    def _raw_scores(self, ctx: list[str]) -> NDArray[np.float64]:
+        """``(B, S)`` scores of sanitized contexts: candidate log-probabilities (direct) or
+        ``log p(context | prompt_s)`` (channel), as the backend returns them."""
+        if self.scoring == "channel":
+            backend = self.backend
+            if not isinstance(backend, ChannelBackend):  # checked at construction; a swapped backend
+                raise InvalidArgumentError("scoring", f"the backend {type(backend).__name__} cannot score texts")
+            return np.asarray(
+                backend.score_texts(self.channel_prompts, [self._query(c) for c in ctx]), dtype=np.float64
+            )
         return np.asarray(self.backend.score(self.prefix, [self._query(c) for c in ctx], self.candidates))
 
     def _check_contexts(self, contexts: Sequence[str]) -> list[str]:
@@ -233,10 +386,7 @@ class LanguageToDistribution:
         if todo:
             uniq = list(todo)
             try:
-                lp = np.asarray(
-                    self.backend.score(self.prefix, [self._query(c) for c in uniq], self.candidates),
-                    dtype=np.float64,
-                )
+                lp = np.asarray(self._raw_scores(uniq), dtype=np.float64)
                 if lp.shape != (len(uniq), len(self.names)) or not np.all(np.isfinite(lp)):
                     raise ValueError(f"backend returned an invalid array of shape {lp.shape}")
             except (KeyboardInterrupt, SystemExit, InvalidArgumentError):
@@ -269,10 +419,12 @@ class LanguageToDistribution:
         return out
 
     def _softmax(self, z: NDArray[np.float64], version: int) -> NDArray[np.float64]:
-        """``(B, S)`` probabilities from raw candidate log-probabilities (calibrated if asked, for
-        the base model only: see ``calibration``)."""
+        """``(B, S)`` probabilities from raw scores (calibrated if asked, for the base model
+        only: see ``calibration``; times the channel reader's prior)."""
         if self.calibration and version == self._base_version:
             z = z - self._content_free_logp(version)
+        if self.prior != "uniform":
+            z = z + self._log_prior
         p = np.exp(z - z.max(axis=1, keepdims=True))
         return p / p.sum(axis=1, keepdims=True)
 
@@ -312,9 +464,7 @@ class LanguageToDistribution:
         when the backend's version changes (e.g. after a DPO round)."""
         if self._cf_logp is None or self._cf_logp[0] != version:
             cf = [sanitize_context(c, self.max_context_chars) for c in self.calibration]
-            lp = np.asarray(
-                self.backend.score(self.prefix, [self._query(c) for c in cf], self.candidates), dtype=np.float64
-            )
+            lp = self._raw_scores(cf)
             q = np.exp(lp - lp.max(axis=1, keepdims=True))
             q /= q.sum(axis=1, keepdims=True)
             self._cf_logp = (version, np.log(np.maximum(q.mean(axis=0), 1e-300)))
@@ -326,7 +476,8 @@ class LanguageToDistribution:
 
         Args:
             contexts: ``B`` strings, sanitized as in :meth:`probabilities`; the prompt is the
-                same (:meth:`prompt`).
+                direct reader's (:attr:`direct_prefix` + the context + the query's end), in
+                both modes: the features read the context the same way.
 
         Returns:
             ``(B, d_model)`` float64, cached per ``(backend version, context)`` (``cache_size``).
@@ -353,7 +504,9 @@ class LanguageToDistribution:
                 self.stats["hidden_cache_hits"] += 1
         todo = [c for c in dict.fromkeys(ctx) if c not in rows]
         if todo:
-            h = np.asarray(backend.hidden_states(self.prefix, [self._query(c) for c in todo]), dtype=np.float64)
+            h = np.asarray(
+                backend.hidden_states(self.direct_prefix, [self._direct_query(c) for c in todo]), dtype=np.float64
+            )
             if h.ndim != 2 or h.shape[0] != len(todo) or not np.all(np.isfinite(h)):
                 raise ScoringError(f"the backend returned an invalid hidden-state array of shape {h.shape}")
             self.stats["hidden_computed"] += len(todo)
@@ -365,7 +518,7 @@ class LanguageToDistribution:
                     if len(self._hidden_cache) > self.cache_size:
                         self._hidden_cache.popitem(last=False)
         if not ctx:  # (0, d_model): the backend knows d_model
-            return np.asarray(backend.hidden_states(self.prefix, []), dtype=np.float64)
+            return np.asarray(backend.hidden_states(self.direct_prefix, []), dtype=np.float64)
         return np.stack([rows[c] for c in ctx])
 
     def prefetch(self, contexts: Sequence[str]) -> None:

@@ -16,6 +16,7 @@ import os
 import shutil
 import uuid
 import warnings
+from collections import OrderedDict
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -42,6 +43,9 @@ _BUNDLED_FILE = "SmolLM2-135M-Instruct.Q4_1.gguf"
 # Distinct truncated suffixes remembered so each is warned about once; past this many the memory
 # is reset (a run that long has seen the warning anyway).
 _MAX_WARNED_SUFFIXES = 10_000
+# Channel prompts whose state (KV cache, last logits) is kept: one per scenario of every channel
+# L2D on this backend (a joint L2D's modules together have a few dozen); least recently used first out.
+_MAX_PROMPT_STATES = 256
 
 
 def cache_dir() -> Path:
@@ -213,8 +217,10 @@ class HFCausalLMBackend:
 
     It is a :class:`~instructmpc.l2d.backend.TrainableBackend` (what DPO needs: :attr:`model`,
     :attr:`tokenizer`, :meth:`encode_suffix`, :meth:`prefix_cache`, :attr:`pad_id`,
-    :attr:`cache_kwarg`, :meth:`invalidate`) and a
-    :class:`~instructmpc.l2d.backend.HiddenStateBackend`.
+    :attr:`cache_kwarg`, :meth:`invalidate`), a
+    :class:`~instructmpc.l2d.backend.HiddenStateBackend` and a
+    :class:`~instructmpc.l2d.backend.ChannelBackend` (:meth:`score_texts`: the channel reader's
+    ``log p(text | prompt)``, each prompt's state computed once per :attr:`version`).
     """
 
     def __init__(
@@ -247,6 +253,8 @@ class HFCausalLMBackend:
         self._prefix_hidden: Any = None  # final hidden state at the prefix's last token
         self._prefix_len = 0
         self._cand_cache: dict[str, list[int]] = {}
+        # (version, prompt) -> channel.PromptState (inference-mode tensors)
+        self._prompt_states: OrderedDict[tuple[int, str], Any] = OrderedDict()
         self._warned_suffixes: set[str] = set()
         pad = self.tokenizer.pad_token_id
         if pad is None:
@@ -267,6 +275,8 @@ class HFCausalLMBackend:
         self._prefix_kv = []
         self._prefix_logits = None
         self._prefix_hidden = None
+        # rebound, not cleared: a shallow copy of this backend (a training copy) keeps its own
+        self._prompt_states = OrderedDict()
 
     def encode(self, text: str) -> list[int]:
         """Token ids of ``text`` without special tokens (what DPO training sees, too)."""
@@ -441,6 +451,65 @@ class HFCausalLMBackend:
                         if any(not e for e in enc):
                             raise InvalidArgumentError("suffixes", "empty suffixes need single-token candidates")
                         out[start : start + len(chunk), j] = lp[:, torch.arange(q), tgt].sum(dim=1).double().numpy()
+        except InvalidArgumentError:
+            raise
+        except Exception as exc:
+            raise ScoringError(f"{type(exc).__name__}: {exc}") from exc
+        if not np.all(np.isfinite(out)):
+            raise ScoringError("the model returned non-finite log-probabilities")
+        return out
+
+    def _prompt_state(self, prompt: str) -> Any:
+        """The :class:`~instructmpc.l2d.channel.PromptState` of ``prompt`` for the current weights
+        (computed once per :attr:`version`; call under ``inference_mode``)."""
+        from .channel import prompt_state
+
+        key = (self.version, prompt)
+        state = self._prompt_states.get(key)
+        if state is None:
+            state = prompt_state(self.model, self.encode(prompt))
+            self._prompt_states[key] = state
+            if len(self._prompt_states) > _MAX_PROMPT_STATES:
+                self._prompt_states.popitem(last=False)
+        else:
+            self._prompt_states.move_to_end(key)
+        return state
+
+    def score_texts(self, prompts: Sequence[str], texts: Sequence[str]) -> NDArray[np.float64]:
+        """See :meth:`ChannelBackend.score_texts`: ``(B, P)`` with ``[b, p] = log p(texts[b] |
+        prompts[p])``, the sum over the text's tokens.
+
+        Each prompt is run once per :attr:`version` (its KV cache and last logits kept); the
+        texts, cut like suffixes (:meth:`encode_suffix`), are scored after it in batches of
+        :attr:`batch_size` (:func:`~instructmpc.l2d.channel.text_logprobs`: one forward per
+        batch, the LM head only where a text token is predicted).
+
+        Raises:
+            InvalidArgumentError: no prompts, an empty prompt or a text with no token.
+            ScoringError: the forward pass failed or returned non-finite values.
+        """
+        import torch
+
+        from .channel import text_logprobs
+
+        if len(prompts) == 0:
+            raise InvalidArgumentError("prompts", "at least one prompt is required")
+        out = np.empty((len(texts), len(prompts)), dtype=np.float64)
+        if len(texts) == 0:
+            return out
+        encoded = [self.encode_suffix(t) for t in texts]  # outside the try: see score
+        if any(not e for e in encoded):
+            raise InvalidArgumentError("texts", "a text to score encodes to no token")
+        if any(not p for p in prompts):
+            raise InvalidArgumentError("prompts", "a channel prompt cannot be empty")
+        try:
+            with torch.inference_mode():
+                for j, prompt in enumerate(prompts):
+                    state = self._prompt_state(prompt)
+                    for start in range(0, len(texts), self.batch_size):
+                        enc = encoded[start : start + self.batch_size]
+                        lp = text_logprobs(self.model, state, enc, pad_id=self.pad_id, cache_kwarg=self.cache_kwarg)
+                        out[start : start + len(enc), j] = lp.double().numpy()
         except InvalidArgumentError:
             raise
         except Exception as exc:

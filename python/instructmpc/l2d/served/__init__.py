@@ -26,6 +26,13 @@ one token; otherwise ``echo`` on vLLM, and ``chain`` on llama-cpp-python and lla
 server (llama.cpp has no ``echo``; llama-cpp-python's shifts the log-probabilities by one
 position for models without a BOS token, such as the bundled SmolLM2).
 
+The channel reader (``scoring="channel"``, :mod:`instructmpc.l2d.channel`) needs the
+log-probability of a whole context after each scenario's prompt
+(:meth:`ServedBackend.score_texts`): it is read by ``echo`` on vLLM and OpenAI-compatible
+servers, and refused with a :class:`ServerCapabilityError` on llama-cpp-python and llama.cpp
+(no usable echo; a chain over every context token would cost one request per token and
+scenario).
+
 Failures are typed (:class:`ServerError` and subclasses, each with ``.url`` and ``.reason``),
 transient ones (connection reset, time-out, HTTP 502/503/504) are retried with exponential
 back-off, and the backend sets ``fail_loudly = True`` so that the L2D raises them instead of

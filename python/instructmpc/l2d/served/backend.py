@@ -241,6 +241,43 @@ class ServedBackend:
             raise MalformedResponseError(self.completions_url, "a candidate has log-probability -inf")
         return out
 
+    def score_texts(self, prompts: Sequence[str], texts: Sequence[str]) -> NDArray[np.float64]:
+        """See :meth:`~instructmpc.l2d.backend.ChannelBackend.score_texts` (the channel reader):
+        ``(B, P)`` with ``[b, p] = log p(texts[b] | prompts[p])``, read by ``echo`` (one
+        completion of ``prompts[p] + texts[b]`` per pair, the echoed log-probs of the text's
+        tokens summed), whatever :attr:`ServedSettings.mode` says (that chooses how candidates
+        are scored).
+
+        Raises:
+            InvalidArgumentError: no prompts, or an empty prompt.
+            ServerCapabilityError: the server has no usable ``echo`` (llama-cpp-python, whose
+                echoed log-probs are shifted by one position for models without a BOS token,
+                and llama.cpp's server, which has none): a context of ``L`` tokens would cost
+                ``L`` next-token requests per scenario over the whole vocabulary (``chain``),
+                so it is refused; score the channel reader locally (a Hugging Face model) or on
+                vLLM.
+            ServerError: a subclass naming the URL and the reason.
+        """
+        if len(prompts) == 0:
+            raise InvalidArgumentError("prompts", "at least one prompt is required")
+        if any(not p for p in prompts):
+            raise InvalidArgumentError("prompts", "a channel prompt cannot be empty")
+        if len(texts) == 0:
+            return np.empty((0, len(prompts)), dtype=np.float64)
+        if any(not t for t in texts):
+            raise InvalidArgumentError("texts", "a text to score cannot be empty")
+        if not self.caps.echo:
+            raise ServerCapabilityError(
+                self.completions_url,
+                f"a {self.kind} server cannot score whole contexts for scoring='channel': it has no usable echo "
+                "(see docs/served.md), and chaining next-token requests costs one request per context token "
+                "and scenario; score the channel reader with a local model or on vLLM",
+            )
+        out = modes.score_echo(self, list(prompts), list(texts)).T.copy()
+        if not np.all(np.isfinite(out)):
+            raise MalformedResponseError(self.completions_url, "a text has log-probability -inf")
+        return out
+
     # -- adapters -----------------------------------------------------------------------
     def load_adapter(
         self, adapter_dir: str | os.PathLike[str], *, base_config: str | os.PathLike[str] | None = None
