@@ -14,7 +14,7 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -380,9 +380,7 @@ def dpo_round_modules(
         if not task.order:
             task.order = list(rng.permutation(len(task.contexts)))
         rows = [int(task.order.pop()) for _ in range(min(settings.batch_size, len(task.order)))]
-        lw, ll, rw_lp, rl_lp = task.terms(rows)
-        margin = settings.beta * ((lw - rw_lp) - (ll - rl_lp))
-        loss = -torch.nn.functional.logsigmoid(margin).mean()
+        loss, margin = _dpo_loss(task, rows, settings.beta)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -409,6 +407,23 @@ def dpo_round_modules(
         )
         for (_, ps), task, n in zip(parts, tasks, stored, strict=True)
     ]
+
+
+class _PairTerms(Protocol):
+    """A module's pairs in :func:`dpo_round_modules` (its direct ``_Task`` or a :class:`_ChannelTask`)."""
+
+    def terms(self, rows: list[int]) -> tuple[Any, Any, Any, Any]: ...
+
+
+def _dpo_loss(task: _PairTerms, rows: list[int], beta: float) -> tuple[Any, Any]:
+    """trl's sigmoid DPO loss over the pairs of contexts ``rows``: ``(loss, margins)`` with
+    ``margin = β [(log π(w) - log π_ref(w)) - (log π(l) - log π_ref(l))]`` per pair and
+    ``loss = mean(-log σ(margin))`` (a 0-d tensor, differentiable)."""
+    import torch
+
+    lw, ll, rw, rl = task.terms(rows)
+    margin = beta * ((lw - rw) - (ll - rl))
+    return -torch.nn.functional.logsigmoid(margin).mean(), margin
 
 
 class _ChannelTask:

@@ -144,7 +144,6 @@ def text_logprobs(
 
     if any(len(t) == 0 for t in texts):
         raise InvalidArgumentError("texts", "a text to score needs at least one token")
-    b = len(texts)
     first = torch.tensor([t[0] for t in texts], dtype=torch.long)
     out = torch.log_softmax(state.last_logits, dim=-1)[first]  # (B,): first tokens, from the prompt
     rows = [i for i, t in enumerate(texts) if len(t) > 1]
