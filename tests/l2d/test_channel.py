@@ -266,7 +266,7 @@ def test_channel_dpo_loss_and_gradient_match_a_plain_reference(own_backend) -> N
     ref_loss = -torch.nn.functional.logsigmoid(ref_margin).mean()
     ref_grads = torch.autograd.grad(ref_loss, params)
     np.testing.assert_allclose(margin.detach().numpy(), ref_margin.detach().numpy(), atol=2e-3)
-    assert abs(float(loss) - float(ref_loss)) < 1e-3
+    assert abs(float(loss.detach()) - float(ref_loss.detach())) < 1e-3
     for g, rg in zip(grads, ref_grads, strict=True):
         np.testing.assert_allclose(g.numpy(), rg.numpy(), atol=1e-4 + 2e-3 * float(rg.abs().max()))
     assert any(float(g.abs().max()) > 0 for g in grads)
