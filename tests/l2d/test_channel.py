@@ -9,9 +9,12 @@ the DPO loss and its gradient by a plain-PyTorch loss on those full forwards.
 from __future__ import annotations
 
 import copy
+import json
+import threading
 import warnings
 from collections.abc import Sequence
-from typing import Any
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import Any, ClassVar
 
 import numpy as np
 import pytest
@@ -295,3 +298,77 @@ def test_one_short_round_raises_the_chosen_probability(own_backend) -> None:  # 
     with pytest.raises(InvalidArgumentError) as info:
         dpo_round(l2d, PAIRS, DpoSettings(engine="trl"))
     assert info.value.argument == "engine"
+
+
+# -- served models -----------------------------------------------------------------------------
+@pytest.mark.server
+def test_llama_cpp_python_refuses_the_channel_reader() -> None:
+    """Its echoed log-probs are shifted for the bundled model (no BOS): a typed refusal, never
+    a silent prior."""
+    from instructmpc.l2d.served import ServerCapabilityError
+    from instructmpc.serve_model import LlamaServerProcess, ServeSettings
+
+    with LlamaServerProcess(ServeSettings(port=0, threads=1), ready_timeout=180) as proc:
+        served = LanguageToDistribution(_library(), TASK, model=proc.url, scoring="channel")
+        assert served.backend.kind == "llama-cpp-python"
+        with pytest.raises(ServerCapabilityError) as info:
+            served.probabilities(CONTEXTS[:1])
+        assert "channel" in info.value.reason and info.value.url.endswith("/v1/completions")
+
+
+class _VllmEcho(BaseHTTPRequestHandler):
+    """Answers like vLLM's ``/v1/models`` and ``/v1/completions`` with ``echo``, the echoed
+    log-probs computed by plain full forwards of the bundled model (the reference): a stand-in
+    for a vLLM server, which needs a GPU. The prompt is tokenized as one text, as a server does."""
+
+    backend: Any = None
+    requests: ClassVar[list[dict[str, Any]]] = []
+
+    def log_message(self, *args: Any) -> None:
+        pass
+
+    def _send(self, body: Any) -> None:
+        data = json.dumps(body).encode()
+        self.send_response(200)
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(data)))
+        self.end_headers()
+        self.wfile.write(data)
+
+    def do_GET(self) -> None:
+        self._send({"object": "list", "data": [{"id": "smol", "object": "model", "owned_by": "vllm"}]})
+
+    def do_POST(self) -> None:
+        import torch
+
+        body = json.loads(self.rfile.read(int(self.headers.get("Content-Length", 0))))
+        type(self).requests.append(body)
+        prompts = body["prompt"] if isinstance(body["prompt"], list) else [body["prompt"]]
+        tok, model = self.backend.tokenizer, self.backend.model
+        out = []
+        for i, text in enumerate(prompts):
+            ids = tok(text, add_special_tokens=False).input_ids
+            with torch.inference_mode():
+                lp = torch.log_softmax(model(input_ids=torch.tensor([ids])).logits[0].float(), dim=-1)
+            nxt = int(lp[-1].argmax())
+            toks = [tok.decode([t]) for t in [*ids, nxt]]
+            lps = [None] + [float(lp[j - 1, ids[j]]) for j in range(1, len(ids))] + [float(lp[-1, nxt])]
+            out.append({"index": i, "text": text + toks[-1], "logprobs": {"tokens": toks, "token_logprobs": lps}})
+        self._send({"choices": out})
+
+
+@pytest.mark.model
+def test_vllm_echo_scores_the_channel_reader(channel: LanguageToDistribution, bundled_backend) -> None:  # type: ignore[no-untyped-def]
+    handler = type("Handler", (_VllmEcho,), {"backend": bundled_backend, "requests": []})
+    httpd = ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+    try:
+        url = f"http://127.0.0.1:{httpd.server_address[1]}/v1"
+        served = LanguageToDistribution(_library(), TASK, model=url, scoring="channel")
+        p = served.probabilities(CONTEXTS[:2])
+        assert all(r["echo"] is True for r in handler.requests)
+        np.testing.assert_allclose(served.logits(CONTEXTS[:2]), channel.logits(CONTEXTS[:2]), atol=2e-3)
+        np.testing.assert_allclose(p, channel.probabilities(CONTEXTS[:2]), atol=2e-3)
+        served.backend.close()
+    finally:
+        httpd.shutdown()
