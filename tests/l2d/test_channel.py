@@ -372,3 +372,18 @@ def test_vllm_echo_scores_the_channel_reader(channel: LanguageToDistribution, bu
         served.backend.close()
     finally:
         httpd.shutdown()
+
+
+def test_library_descriptions_are_checked_and_persisted(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from instructmpc.l2d import ScenarioError
+
+    lib = _library((9, 1, 1, 1))
+    back = ScenarioLibrary.load(lib.save(tmp_path / "lib"))
+    assert back.descriptions == DESCRIPTIONS and list(back.counts) == [9, 1, 1, 1]
+    own = lib.with_descriptions({"calm": "still air"})
+    assert own.descriptions == {"calm": "still air"} and lib.descriptions == DESCRIPTIONS
+    with pytest.raises(ScenarioError) as info:
+        lib.with_descriptions({"gale": "a gale"})
+    assert info.value.argument == "descriptions" and "gale" in str(info.value)
+    with pytest.raises(ScenarioError):
+        lib.with_descriptions({"calm": 3})  # type: ignore[dict-item]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -62,7 +62,10 @@ class ScenarioLibrary:
 
     ``trajectories[i, j]`` is the disturbance expected ``j`` steps after the prediction time under
     scenario ``names[i]`` (same units as the plant's ``w``). ``counts[i]`` is how many historical
-    windows the trajectory was averaged from (0 if given by hand), ``descriptions`` is free text.
+    windows the trajectory was averaged from (0 if given by hand). ``descriptions`` maps some or
+    all names to a sentence stating the scenario in words (the channel reader's, see
+    ``docs/reading.md``: ``LanguageToDistribution(lib, task, scoring="channel")`` needs one per
+    scenario); they are saved and loaded with the library.
     """
 
     names: tuple[str, ...]
@@ -94,6 +97,7 @@ class ScenarioLibrary:
         if counts.shape != (len(names),):
             raise ScenarioError("counts", f"expected shape ({len(names)},), got {counts.shape}")
         object.__setattr__(self, "counts", counts)
+        object.__setattr__(self, "descriptions", _check_descriptions(self.descriptions, names))
         traj.setflags(write=False)
 
     # -- construction ---------------------------------------------------------------------
@@ -171,6 +175,10 @@ class ScenarioLibrary:
         except ValueError:
             raise InvalidArgumentError("name", f"unknown scenario {name!r}; known: {list(self.names)}") from None
 
+    def with_descriptions(self, descriptions: Mapping[str, str]) -> ScenarioLibrary:
+        """A copy of this library whose descriptions are ``descriptions`` (``{name: text}``)."""
+        return replace(self, descriptions=dict(descriptions))
+
     def as_dict(self) -> dict[str, NDArray[np.float64]]:
         """``{name: (k, n)}`` in library order (what :class:`LanguageToDistribution` takes)."""
         return {name: self.trajectories[i].copy() for i, name in enumerate(self.names)}
@@ -207,6 +215,23 @@ class ScenarioLibrary:
                 descriptions=header.get("descriptions", {}),
                 metadata=header.get("metadata", {}),
             )
+
+
+def _check_descriptions(descriptions: Any, names: tuple[str, ...]) -> dict[str, str]:
+    """``descriptions`` as a plain dict of known names to strings.
+
+    Raises:
+        ScenarioError: not a mapping, a name that is not a scenario, or a text that is not a str.
+    """
+    if not isinstance(descriptions, Mapping):
+        raise ScenarioError("descriptions", f"expected a mapping name -> text, got {type(descriptions).__name__}")
+    unknown = sorted(str(n) for n in descriptions if n not in names)
+    if unknown:
+        raise ScenarioError("descriptions", f"descriptions of unknown scenarios {unknown}; known: {list(names)}")
+    bad = sorted(str(n) for n, t in descriptions.items() if not isinstance(t, str))
+    if bad:
+        raise ScenarioError("descriptions", f"the descriptions of {bad} are not strings")
+    return {n: descriptions[n] for n in names if n in descriptions}
 
 
 def scenario_distances(window: ArrayLike, trajectories: ArrayLike) -> NDArray[np.float64]:
