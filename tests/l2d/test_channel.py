@@ -77,18 +77,30 @@ def test_channel_scores_match_plain_full_forwards(channel: LanguageToDistributio
     assert channel.channel_prompt("west").endswith(
         "The expected scenario is west: a gust from the west hits the robot at this step.\nThe current context:"
     )
-    got = channel.logits(CONTEXTS)  # batched, cached prompt states, gathered head
+    # more contexts than a batch holds (8), of mixed lengths: batches are formed by length
+    many = [
+        *CONTEXTS,
+        "Calm.",
+        "Anemometer report: wind negligible.",
+        "The battery is at 40%. No blast is coming.",
+        "A strong blast will shove the robot toward the east at this very step.",
+        "Expect still air.",
+        "Gust!",
+    ]
+    assert bundled_backend.batch_size < len(many)
+    got_many = channel.logits(many)  # batched, cached prompt states, gathered head
     with torch.inference_mode():
-        ref = np.array(
+        ref_many = np.array(
             [
                 [
                     float(_plain_text_logprob(bundled_backend.model, bundled_backend, pr, " " + c))
                     for pr in channel.channel_prompts
                 ]
-                for c in CONTEXTS
+                for c in many
             ]
         )
-    np.testing.assert_allclose(got, ref, atol=2e-3)
+    np.testing.assert_allclose(got_many, ref_many, atol=2e-3)
+    got, ref = got_many[: len(CONTEXTS)], ref_many[: len(CONTEXTS)]
     p = channel.probabilities(CONTEXTS)
     z = np.exp(ref - ref.max(axis=1, keepdims=True))
     np.testing.assert_allclose(p, z / z.sum(axis=1, keepdims=True), atol=2e-3)

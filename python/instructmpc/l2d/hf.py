@@ -482,7 +482,9 @@ class HFCausalLMBackend:
         Each prompt is run once per :attr:`version` (its KV cache and last logits kept); the
         texts, cut like suffixes (:meth:`encode_suffix`), are scored after it in batches of
         :attr:`batch_size` (:func:`~instructmpc.l2d.channel.text_logprobs`: one forward per
-        batch, the LM head only where a text token is predicted).
+        batch, the LM head only where a text token is predicted). Batches are formed in order
+        of token length, so that a batch pads little: every padded position costs a full
+        forward position (robot contexts with and without a distractor sentence differ by 2x).
 
         Raises:
             InvalidArgumentError: no prompts, an empty prompt or a text with no token.
@@ -502,14 +504,16 @@ class HFCausalLMBackend:
             raise InvalidArgumentError("texts", "a text to score encodes to no token")
         if any(not p for p in prompts):
             raise InvalidArgumentError("prompts", "a channel prompt cannot be empty")
+        by_length = sorted(range(len(encoded)), key=lambda i: len(encoded[i]))
+        batches = [by_length[k : k + self.batch_size] for k in range(0, len(by_length), self.batch_size)]
         try:
             with torch.inference_mode():
                 for j, prompt in enumerate(prompts):
                     state = self._prompt_state(prompt)
-                    for start in range(0, len(texts), self.batch_size):
-                        enc = encoded[start : start + self.batch_size]
+                    for rows in batches:
+                        enc = [encoded[i] for i in rows]
                         lp = text_logprobs(self.model, state, enc, pad_id=self.pad_id, cache_kwarg=self.cache_kwarg)
-                        out[start : start + len(enc), j] = lp.double().numpy()
+                        out[rows, j] = lp.double().numpy()
         except InvalidArgumentError:
             raise
         except Exception as exc:
