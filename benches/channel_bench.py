@@ -5,7 +5,8 @@ batched rate (contexts/s), the channel reader's, and their ratio to the channel 
 natural budget ``direct ÷ S`` (the channel reader runs each context once after each of the
 ``S`` scenario prompts; target: ratio ≥ 0.5). The direct rate is measured before and after the
 channel one and averaged, so a change of the machine's load during the run shows as a spread
-(``direct_ctx_per_s_runs``). Each reader is warmed up first (its prompt's KV cache, computed once
+(``direct_ctx_per_s_runs``). The channel reader's rate one context at a time (8 contexts) is
+printed too. Each reader is warmed up first (its prompt's KV cache, computed once
 per model version, is not counted).
 
 With ``--accuracy-episodes N`` (default 2; 0 skips it) it also reads the labelled contexts of
@@ -88,6 +89,12 @@ def main() -> None:
     runs = [_rate(direct, ctx)]
     out["channel_ctx_per_s"] = _rate(channel, ctx)
     runs.append(_rate(direct, ctx))
+    channel.clear_cache()
+    singles = ctx[:8]
+    t0 = time.perf_counter()
+    for c in singles:
+        channel.probabilities([c])
+    out["channel_one_at_a_time_ctx_per_s"] = len(singles) / (time.perf_counter() - t0)
     S = len(lib.names)
     out["scenarios"] = S
     out["contexts"] = len(ctx)
