@@ -6,6 +6,7 @@ backend is created.
 
 from .backend import (
     AdapterTarget,
+    ChannelBackend,
     HiddenStateBackend,
     ScoringBackend,
     TrainableBackend,
@@ -27,6 +28,7 @@ from .scenarios import ScenarioLibrary
 
 __all__ = [
     "AdapterTarget",
+    "ChannelBackend",
     "HFCausalLMBackend",
     "HiddenStateBackend",
     "InvalidArgumentError",
