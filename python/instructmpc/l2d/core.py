@@ -13,9 +13,9 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .backend import ChannelBackend, HiddenStateBackend, ScoringBackend, fails_loudly, resolve_backend
+from .backend import ChannelBackend, ScoringBackend, fails_loudly, resolve_backend
 from .channel import channel_prompt, check_descriptions
-from .errors import InvalidArgumentError, ScoringError, ScoringFallbackWarning
+from .errors import InvalidArgumentError, ScoringFallbackWarning
 from .scenarios import ScenarioLibrary, as_trajectories
 
 __all__ = ["LanguageToDistribution", "sanitize_context"]
@@ -486,40 +486,9 @@ class LanguageToDistribution:
             InvalidArgumentError: the backend gives no hidden states (``argument="model"``).
             ScoringError: the backend failed; there is no prior to fall back to for features.
         """
-        backend = self.backend
-        if not isinstance(backend, HiddenStateBackend):
-            raise InvalidArgumentError(
-                "model",
-                f"the backend {type(self.backend).__name__} gives no hidden states "
-                "(a local Hugging Face model is needed for language-model features)",
-            )
-        ctx = self._check_contexts(contexts)
-        version = int(backend.version)
-        rows: dict[str, NDArray[np.float64]] = {}
-        for c in ctx:
-            hit = self._hidden_cache.get((version, c)) if self.cache_size else None
-            if hit is not None:
-                self._hidden_cache.move_to_end((version, c))
-                rows[c] = hit
-                self.stats["hidden_cache_hits"] += 1
-        todo = [c for c in dict.fromkeys(ctx) if c not in rows]
-        if todo:
-            h = np.asarray(
-                backend.hidden_states(self.direct_prefix, [self._direct_query(c) for c in todo]), dtype=np.float64
-            )
-            if h.ndim != 2 or h.shape[0] != len(todo) or not np.all(np.isfinite(h)):
-                raise ScoringError(f"the backend returned an invalid hidden-state array of shape {h.shape}")
-            self.stats["hidden_computed"] += len(todo)
-            for c, row in zip(todo, h, strict=True):
-                row.setflags(write=False)  # cached rows are shared: never handed out writable
-                rows[c] = row
-                if self.cache_size:
-                    self._hidden_cache[(version, c)] = row
-                    if len(self._hidden_cache) > self.cache_size:
-                        self._hidden_cache.popitem(last=False)
-        if not ctx:  # (0, d_model): the backend knows d_model
-            return np.asarray(backend.hidden_states(self.direct_prefix, []), dtype=np.float64)
-        return np.stack([rows[c] for c in ctx])
+        from .hidden import cached_hidden_states
+
+        return cached_hidden_states(self, contexts)
 
     def prefetch(self, contexts: Sequence[str]) -> None:
         """Score (and cache) the distinct contexts in batches, ahead of step-by-step use."""
