@@ -103,6 +103,7 @@ bench: build server
 	$(PY) benches/compare.py | tee $(BENCH_OUT)/compare.txt
 	$(PY) benches/gym_bench.py | tee $(BENCH_OUT)/gym.txt
 	$(PY) benches/gate_bench.py | tee $(BENCH_OUT)/gate.txt
+	$(PY) benches/channel_bench.py --threads 1 | tee $(BENCH_OUT)/channel.txt
 	$(PY) benches/l2d_bench.py --threads 1 | tee $(BENCH_OUT)/l2d.txt
 	$(PY) -m instructmpc serve-model --bench 64 --threads 1 | tee $(BENCH_OUT)/served.json
 
