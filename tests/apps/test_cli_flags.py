@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from instructmpc.cli import build_parser, main
+from tests.helpers.deps import require
 
 
 def _commands() -> dict[str, argparse.ArgumentParser]:
@@ -66,7 +67,7 @@ def test_a_missing_extra_is_one_line_naming_it_and_exit_2(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     for name in checked_before:  # the command checks these first: they must be there
-        pytest.importorskip(name)
+        require(name)
     monkeypatch.setitem(sys.modules, module, None)  # `import module` now fails as if not installed
     out = tmp_path / "out"
     args = [*argv, "--out", str(out)] if argv[0] != "console" else [*argv, "--run-dir", str(out)]
@@ -83,7 +84,7 @@ def test_a_missing_extra_is_one_line_naming_it_and_exit_2(
 def test_energy_without_the_language_model_needs_no_llm_extra(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    pytest.importorskip("pvlib")
+    require("pvlib")
     monkeypatch.setitem(sys.modules, "torch", None)
     assert main(["energy", "--days", "2", "--no-lm", "--quiet", "--out", str(tmp_path / "out")]) == 0
     assert "classic" in capsys.readouterr().out

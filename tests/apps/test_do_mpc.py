@@ -22,11 +22,12 @@ import instructmpc as im
 from instructmpc.errors import InvalidArgumentError, NonFiniteError, ShapeError
 from instructmpc.integrations import do_mpc as bridge
 from instructmpc.loop.forecast import Forecast
+from tests.helpers.deps import require
 
 
 @pytest.fixture(scope="module")
 def dm() -> Any:
-    pytest.importorskip("do_mpc")
+    require("do_mpc")
     return bridge.import_do_mpc()
 
 

@@ -15,7 +15,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-gym = pytest.importorskip("gymnasium")
+from tests.helpers.deps import require
+
+gym = require("gymnasium", "the gym extra")
 
 import instructmpc as im  # noqa: E402
 from instructmpc.errors import InstructMPCError, InvalidArgumentError, NonFiniteError, ShapeError  # noqa: E402
@@ -208,8 +210,8 @@ def test_robot_rewards_are_the_stage_costs_and_the_terminal_cost_ends_the_episod
 # --------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def energy_env():  # type: ignore[no-untyped-def]
-    pytest.importorskip("pvlib")
-    pytest.importorskip("pvanalytics")
+    require("pvlib", "the energy extra")
+    require("pvanalytics", "the energy extra")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)  # pvlib's own, on pandas
         env = BuildingEnergyEnv(days=3, carry_soc=False)
@@ -319,7 +321,7 @@ def test_check_env_passes_with_only_the_documented_warning() -> None:
 
     msgs = _gym_warnings(robot)
     assert len(msgs) >= 1 and all(ROBOT_ACTION_WARNING in m for m in msgs), msgs
-    pytest.importorskip("pvlib")
+    require("pvlib", "the energy extra")
 
     def energy() -> None:
         env = gym.make("instructmpc/BuildingEnergy-v0")
@@ -399,8 +401,8 @@ def backend(request):  # type: ignore[no-untyped-def]
         return request.getfixturevalue("bundled_backend")
     except pytest.FixtureLookupError:
         pass
-    pytest.importorskip("torch")
-    pytest.importorskip("transformers")
+    require("torch", "the llm extra")
+    require("transformers")
     from instructmpc.l2d.hf import HFCausalLMBackend
 
     return HFCausalLMBackend(None, batch_size=16)

@@ -27,6 +27,7 @@ from instructmpc.theory import (
     learning_rates,
     theorem1_bound,
 )
+from tests.helpers.deps import require
 
 A = np.array([[1.0, 0.5], [0.0, 1.0]])
 B = np.array([[0.0], [0.5]])
@@ -232,7 +233,7 @@ def test_adaptive_head_is_adagrad_norm_of_a_numpy_loop(g0: float | None) -> None
 
 
 def test_head_adaptive_regret_stays_below_the_bound_at_every_T() -> None:
-    cp = pytest.importorskip("cvxpy")
+    cp = require("cvxpy")
     rng = np.random.default_rng(3)
     T = 40
     phi = features(rng, T)

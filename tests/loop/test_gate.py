@@ -23,6 +23,7 @@ import scipy.linalg
 import instructmpc as im
 from instructmpc.errors import InvalidArgumentError, LoopStateError, RunDirMismatchError
 from instructmpc.loop import TrustGate
+from tests.helpers.deps import require
 
 A = np.array([[1.0, 0.5], [0.0, 1.0]])
 B = np.array([[0.0], [0.5]])
@@ -607,7 +608,7 @@ def test_the_docs_example_runs(tmp_path: Path) -> None:
 # -- with the bundled language model: the gate across a DPO round ----------------------------------
 @pytest.mark.model
 def test_gate_keeps_learning_across_a_dpo_round(tmp_path: Path) -> None:
-    pytest.importorskip("torch")
+    require("torch")
     mpc = im.LqMpc(A, B, Q, R, horizon=K)
     l2d = im.LanguageToDistribution(im.ScenarioLibrary.from_dict(SCEN), TASK)
     gate = TrustGate(0.8)
