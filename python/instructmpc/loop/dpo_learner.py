@@ -1,10 +1,11 @@
 """The DPO learner: preference pairs from revealed windows, DPO rounds on the language model.
 
-For each revealed window whose step's context is new (this implementation's rule: a context
-gives pairs once, the paper has no such rule), the distance rule ranks the step's scenarios and
-the pairs go durably to the store; the context is then recorded as seen. Every ``threshold`` new
-pairs a round fine-tunes the model (:mod:`.training`: inline, or in a background worker while
-control goes on with the previous adapter); its adapter is installed where scoring happens
+For each revealed window the distance rule ranks the step's scenarios and the pairs go durably to
+the store, at most ``repeats`` windows per text per episode (:mod:`.repeats`: what a text that
+repeats gives, and what ``threshold`` counts; ``repeats=0`` is the earlier first-seen rule, a
+text gives pairs once). Every ``threshold`` new first-window pairs a round fine-tunes the model
+(:mod:`.training`: inline, or in a background worker while control goes on with the previous
+adapter); its adapter is installed where scoring happens
 (:func:`~instructmpc.l2d.adapters.install_adapter`: the local model, or the server).
 
 A round that fails does not stop control: a :class:`TrainingFailedWarning`, the pairs stay,
@@ -31,6 +32,7 @@ from ..l2d.backend import ScoringBackend, TrainableBackend, is_served
 from ..l2d.core import LanguageToDistribution
 from ..l2d.joint import JointL2D
 from .forecast import Forecast
+from .repeats import RepeatIndex
 from .rundir import MemoryRunDir, PairStore, RunStorage, SeenContexts
 from .steps import RevealedWindow, StepRecord
 from .training import BackgroundTrainer, RoundResult, run_round
@@ -55,6 +57,9 @@ class DpoLearnerSettings:
         pairs_per_step: cap on pairs per revealed step (>= 1; ``None``: no cap).
         balance: class-balance a round's pairs over the chosen scenario.
         replay: a round trains on the ``replay`` most recent pairs (>= 1; ``None``: all).
+        repeats: windows per text per episode that form pairs, and per text the most recent
+            windows a round trains on (>= 1, :mod:`.repeats`); 0: a text forms pairs only at the
+            first window it is ever seen in (the rule of earlier versions; ``seen.jsonl``).
     """
 
     threshold: int = 240
@@ -65,6 +70,7 @@ class DpoLearnerSettings:
     pairs_per_step: int | None = 2
     balance: bool = False
     replay: int | None = None
+    repeats: int = 4
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__  # frozen: the checked values replace the given ones
@@ -72,6 +78,7 @@ class DpoLearnerSettings:
         set_(self, "rounds", check_int("rounds", self.rounds, minimum=0, allow_none=True))
         set_(self, "pairs_per_step", check_int("pairs_per_step", self.pairs_per_step, allow_none=True))
         set_(self, "replay", check_int("replay", self.replay, allow_none=True))
+        set_(self, "repeats", check_int("repeats", self.repeats, minimum=0))
         if self.training not in ("inline", "background"):
             raise InvalidArgumentError("training", f"must be 'inline' or 'background', got {self.training!r}")
         if self.pair_rule not in ("hardest", "best_vs_rest", "all"):
@@ -87,7 +94,7 @@ class DpoLearnerSettings:
         return {
             "threshold": self.threshold, "rounds": self.rounds, "training": self.training,
             "pair_rule": self.pair_rule, "pairs_per_step": self.pairs_per_step, "balance": self.balance,
-            "replay": self.replay,
+            "replay": self.replay, "repeats": self.repeats,
             "dpo": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self.dpo).items()},
         }  # fmt: skip
 
@@ -134,6 +141,7 @@ class DpoLearner:
         self._run: RunStorage = MemoryRunDir()  # until resume(): an empty run in memory
         self._stores: dict[str, PairStore] = self._run.pair_stores(list(self.modules))
         self._seen: SeenContexts = self._run.seen_contexts()
+        self._index = RepeatIndex(settings.repeats)
         self._trainer = BackgroundTrainer()
         self._failed_at: int | None = None  # pairs count when the last round failed
         self.stats = {"pairs_added": 0, "adapter_swaps": 0}
@@ -148,6 +156,12 @@ class DpoLearner:
     def rounds(self) -> list[dict[str, Any]]:
         """Metadata of the finished rounds."""
         return self._run.rounds()
+
+    @property
+    def counted_pairs(self) -> int:
+        """The pairs ``threshold`` counts: first-window pairs (:mod:`.repeats`; all pairs under
+        ``repeats=0``)."""
+        return self._index.first_window_pairs
 
     @property
     def busy(self) -> bool:
@@ -168,6 +182,7 @@ class DpoLearner:
         self._run = run
         self._stores = run.pair_stores(list(self.modules))
         self._seen = run.seen_contexts()
+        self._index.rebuild({name: s.pairs() for name, s in self._stores.items()})
         self._restore_adapter()
         return run.episodes
 
@@ -197,6 +212,18 @@ class DpoLearner:
 
     # -- pairs ----------------------------------------------------------------------------
     def _add_pairs(self, revealed: Sequence[RevealedWindow], episode: int) -> int:
+        if self.settings.repeats == 0:
+            return self._add_first_seen_pairs(revealed, episode)
+        new: dict[str, list[PreferencePair]] = {name: [] for name in self.modules}
+        for r in revealed:
+            if not self._index.admits(r.step.context, episode, r.step.t):
+                continue
+            for name, pairs in self._pairs_for(r, episode).items():
+                new[name] += self._index.record(name, pairs)
+        return self._store_new(new)
+
+    def _add_first_seen_pairs(self, revealed: Sequence[RevealedWindow], episode: int) -> int:
+        """``repeats=0``: a context forms pairs at the first window it is ever revealed in."""
         new: dict[str, list[PreferencePair]] = {name: [] for name in self.modules}
         new_seen: list[str] = []
         for r in revealed:
@@ -205,15 +232,22 @@ class DpoLearner:
                 continue
             new_seen.append(context)
             for name, pairs in self._pairs_for(r, episode).items():
-                new[name] += pairs
+                new[name] += self._index.record(name, pairs)
+        added = self._store_new(new, train=False)
+        if new_seen:  # after the pairs: a crash in between forms them again (the store de-duplicates)
+            self._seen.add(new_seen)
+        if added:
+            self._maybe_train()
+        return added
+
+    def _store_new(self, new: Mapping[str, Sequence[PreferencePair]], train: bool = True) -> int:
+        """Durably append each module's new pairs (one batch per module); a round if due."""
         added = 0
         for name, pairs in new.items():
             if pairs:
                 added += self._stores[name].append(pairs)
-        if new_seen:  # after the pairs: a crash in between forms them again (the store de-duplicates)
-            self._seen.add(new_seen)
         self.stats["pairs_added"] += added
-        if added:
+        if added and train:
             self._maybe_train()
         return added
 
@@ -272,9 +306,10 @@ class DpoLearner:
         done = len(self.rounds)
         if s.rounds is not None and done >= s.rounds:
             return False
-        if self._failed_at is not None and self.pairs < self._failed_at + s.threshold:
+        counted = self.counted_pairs
+        if self._failed_at is not None and counted < self._failed_at + s.threshold:
             return False
-        return self.pairs >= s.threshold * (done + 1)
+        return counted >= s.threshold * (done + 1)
 
     def _maybe_train(self) -> None:
         if not self._due():
@@ -283,6 +318,7 @@ class DpoLearner:
         r = len(self.rounds) + 1
         kw: dict[str, Any] = {
             "round_index": r, "replay": s.replay, "balance": s.balance, "pairs_total": self.pairs,
+            "per_text": s.repeats or None, "counted_pairs": self.counted_pairs,
             "adapter_dir": self._run.adapter_dir(r),
         }  # fmt: skip
         if s.training == "background":
@@ -300,18 +336,24 @@ class DpoLearner:
         self._round_done(res, swap=self._served)
 
     def _round_failed(self, exc: BaseException) -> None:
-        self._failed_at = self.pairs
+        self._failed_at = self.counted_pairs
         warnings.warn(
             f"DPO round {len(self.rounds) + 1} failed ({type(exc).__name__}: {exc}); control goes on with the "
             f"previous adapter, the {self.pairs} pairs are kept, the next attempt after "
-            f"{self.settings.threshold} more pairs",
+            f"{self.settings.threshold} more counted pairs",
             TrainingFailedWarning,
             stacklevel=3,
         )
 
     def _round_done(self, res: RoundResult, *, swap: bool) -> None:
         self._run.add_round(
-            {"round": res.round_index, "pairs_in_store": self.pairs, "seconds": res.seconds, "metrics": res.metrics}
+            {
+                "round": res.round_index,
+                "pairs_in_store": self.pairs,
+                "counted_pairs": self.counted_pairs,
+                "seconds": res.seconds,
+                "metrics": res.metrics,
+            }
         )
         if swap and res.adapter is not None:
             self._install_adapter(res.adapter)

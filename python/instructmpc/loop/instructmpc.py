@@ -64,7 +64,8 @@ class InstructMPC:
         run_dir: directory for the store, the seen contexts, the state and the adapters;
             reopening an existing one resumes it (rounds, pairs, newest adapter). ``None`` keeps
             everything in memory (nothing survives the process).
-        threshold: new preference pairs per DPO round (the paper: 240 robot, 500 energy).
+        threshold: new counted preference pairs per DPO round (the paper: 240 robot, 500 energy;
+            see ``repeats`` for what is counted).
         rounds: maximum number of rounds; ``None`` runs a round every ``threshold`` new pairs for
             as long as the loop lives.
         dpo: LoRA / DPO settings of one round (default ``DpoSettings()``).
@@ -78,6 +79,10 @@ class InstructMPC:
         pairs_per_step: cap on pairs per revealed step (``None``: no cap).
         balance: class-balance each round's pairs over the chosen scenario.
         replay: a round trains on the ``replay`` most recent pairs (``None``: the whole store).
+        repeats: a text that repeats forms pairs at up to ``repeats`` windows per episode, and a
+            round trains on each text's ``repeats`` most recent windows; ``threshold`` counts the
+            pairs of each text's first window per episode (``docs/loop.md``, "Texts that repeat").
+            ``0``: a text forms pairs only the first time it is seen (the rule of earlier runs).
         episode_length: steps per episode, if known: forecasts are then truncated to the steps
             left (the controller ignores disturbances past the episode's end).
         train_backend: for an L2D that scores with a served model (``model="http://..."``): a
@@ -106,6 +111,7 @@ class InstructMPC:
         pairs_per_step: int | None = 2,
         balance: bool = False,
         replay: int | None = None,
+        repeats: int = 4,
         episode_length: int | None = None,
         train_backend: ScoringBackend | None = None,
         gate: TrustGate | None = None,
@@ -129,6 +135,7 @@ class InstructMPC:
         settings = DpoLearnerSettings(
             threshold=threshold, rounds=rounds, dpo=DpoSettings() if dpo is None else dpo, training=training,
             pair_rule=pair_rule, pairs_per_step=pairs_per_step, balance=balance, replay=replay,
+            repeats=repeats,
         )  # fmt: skip
         self.episode_length = check_int("episode_length", episode_length, allow_none=True)
         if training == "background" and run_dir is None:
@@ -180,6 +187,12 @@ class InstructMPC:
     def pairs(self) -> int:
         """Preference pairs in the store (all modules)."""
         return 0 if self._dpo is None else self._dpo.pairs
+
+    @property
+    def counted_pairs(self) -> int:
+        """The stored pairs ``threshold`` counts: those of each text's first window per episode
+        (``docs/loop.md``, "Texts that repeat")."""
+        return 0 if self._dpo is None else self._dpo.counted_pairs
 
     @property
     def rounds(self) -> list[dict[str, Any]]:

@@ -28,23 +28,33 @@ import numpy as np
 from ..finetune.dpo import DpoSettings
 from ..finetune.pairs import PreferencePair
 
-__all__ = ["BackgroundTrainer", "RoundResult", "run_round", "select_pairs"]
+__all__ = ["BackgroundTrainer", "RoundResult", "recent_windows", "run_round", "select_pairs"]
 
 
 def select_pairs(
-    pairs: Sequence[PreferencePair], *, replay: int | None, balance: bool, limit: int | None, seed: int
+    pairs: Sequence[PreferencePair],
+    *,
+    replay: int | None,
+    balance: bool,
+    limit: int | None,
+    seed: int,
+    per_text: int | None = None,
 ) -> list[PreferencePair]:
     """The pairs one round trains on.
 
     Args:
         pairs: the store, oldest first.
+        per_text: keep, of each distinct text, only the pairs of its ``per_text`` most recent
+            windows (by episode, then step), so that a text that repeats does not drown the rest
+            (:mod:`.repeats`; ``None``: every pair). Applied first.
         replay: keep only the ``replay`` most recent pairs (``None``: all).
         balance: draw round-robin over the chosen scenario so that a frequent class (``calm``)
             cannot drown the rare ones: every class contributes equally until it runs out.
         limit: at most this many pairs (``None``: no cap).
         seed: shuffling seed.
     """
-    pool = list(pairs)[-replay:] if replay else list(pairs)
+    pool = list(pairs) if per_text is None else recent_windows(pairs, per_text)
+    pool = pool[-replay:] if replay else pool
     rng = np.random.default_rng(seed)
     if not balance:
         idx = rng.permutation(len(pool))
@@ -62,6 +72,15 @@ def select_pairs(
                 out.append(q.pop())
     order = rng.permutation(len(out))  # shuffle across classes (no runs of one class; docs/design.md, DPO)
     return [out[i] for i in order]
+
+
+def recent_windows(pairs: Sequence[PreferencePair], n: int) -> list[PreferencePair]:
+    """The pairs of each text's ``n`` most recent windows ``(episode, t)``, in store order."""
+    windows: dict[str, set[tuple[int, int]]] = {}
+    for p in pairs:
+        windows.setdefault(p.context, set()).add((p.episode, p.t))
+    keep = {c: set(sorted(w)[-n:]) for c, w in windows.items()}
+    return [p for p in pairs if (p.episode, p.t) in keep[p.context]]
 
 
 class RoundResult:
@@ -84,6 +103,8 @@ def run_round(
     balance: bool,
     adapter_dir: Path | None,
     pairs_total: int,
+    per_text: int | None = None,
+    counted_pairs: int | None = None,
 ) -> RoundResult:
     """Train every module that has pairs (in place, on the modules' shared backend), then save
     the adapter to ``adapter_dir`` (if given). Returns the round's result."""
@@ -99,6 +120,7 @@ def run_round(
             balance=balance,
             limit=settings.max_pairs,
             seed=settings.seed + round_index,
+            per_text=per_text,
         )
         if chosen:
             parts.append((name, module, chosen))
@@ -118,7 +140,10 @@ def run_round(
     seconds = time.perf_counter() - t0
     path = None
     if adapter_dir is not None and backend is not None:
-        meta = {"round": round_index, "pairs_in_store": pairs_total, "seconds": seconds, "metrics": metrics}
+        meta = {
+            "round": round_index, "pairs_in_store": pairs_total, "counted_pairs": counted_pairs,
+            "seconds": seconds, "metrics": metrics,
+        }  # fmt: skip
         path = save_adapter(backend, adapter_dir, meta)
     return RoundResult(round_index, metrics, path, seconds)
 

@@ -80,6 +80,7 @@ def prepare_out(out: Path, state: dict[str, Any], *, overwrite: bool, resume: bo
         if not st.exists():
             raise OutputDirError("out", f"{out} holds no run to resume (no state.json)")
         old = json.loads(st.read_text(encoding="utf-8"))
+        old.get("config", {}).setdefault("repeats", 0)  # runs made before the field: the rule they used
         if old != state:
             diff = sorted(k for k in set(old) | set(state) if old.get(k) != state.get(k))
             cfg = sorted(
@@ -282,6 +283,7 @@ def _run(args: argparse.Namespace) -> int:
         dpo_threshold=args.dpo_threshold if args.dpo_threshold is not None else EnergyConfig.dpo_threshold,
         dpo_steps=args.dpo_steps if args.dpo_steps is not None else EnergyConfig.dpo_steps,
         dpo_batch=args.dpo_batch,
+        repeats=args.repeats,
     )
     out = Path(args.out)
     run = run_experiment(
@@ -317,6 +319,12 @@ def register(subparsers: Any) -> None:
         default=None,
         help="local Hugging Face checkpoint or .gguf (default: bundled SmolLM2-135M), or a server's URL"
         " http://HOST:PORT/v1 serving the bundled model (instructmpc serve-model; DPO trains a local copy)",
+    )
+    p.add_argument(
+        "--repeats",
+        type=int,
+        default=0,
+        help="windows per text per day that form pairs (default 0: a text forms pairs once; docs/loop.md)",
     )
     p.add_argument("--dpo-threshold", type=int, default=None,
                    help=f"new pairs per DPO round, rounds repeat (default {EnergyConfig.dpo_threshold})")  # fmt: skip

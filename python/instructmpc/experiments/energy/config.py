@@ -56,7 +56,8 @@ class EnergyConfig:
         dpo_steps: optimizer steps per module and round; dpo_batch: contexts per step.
         dpo_learning_rate, dpo_beta: DPO settings of a round.
         dpo_max_pairs: pairs a round samples per module (``None``: all selected).
-        pair_rule, pairs_per_step, balance, replay: the loop's pair selection (see docs/loop.md).
+        pair_rule, pairs_per_step, balance, replay, repeats: the loop's pair selection (see
+            docs/loop.md; ``repeats=0``, the committed run's rule: a text forms pairs once).
         few_shot: put the family-0 few-shot examples before the query.
         model: local checkpoint path (``None``: the bundled SmolLM2-135M).
     """
@@ -83,6 +84,7 @@ class EnergyConfig:
     pairs_per_step: int | None = 2
     balance: bool = False
     replay: int | None = None
+    repeats: int = 0
     few_shot: bool = False
     model: str | None = None
     battery: RintParams = field(default_factory=RintParams)
@@ -104,6 +106,7 @@ class EnergyConfig:
                 "pair_rule", f"must be 'hardest', 'best_vs_rest' or 'all', got {self.pair_rule!r}"
             )
         check_int("burn_in_days", self.burn_in_days)
+        check_int("repeats", self.repeats, minimum=0)
 
     def to_json(self) -> dict[str, Any]:
         """A JSON-able dict of every field (nested dataclasses as dicts)."""

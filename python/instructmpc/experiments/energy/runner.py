@@ -299,6 +299,7 @@ class Experiment:
             pairs_per_step=c.pairs_per_step,
             balance=c.balance,
             replay=c.replay,
+            repeats=c.repeats,
             train_backend=self.train_backend(joint),
         )
 

@@ -26,7 +26,7 @@ def _run(args: argparse.Namespace) -> int:
 
     cfg = RobotExperimentConfig.quick() if args.quick else RobotExperimentConfig()
     over: dict[str, Any] = {}
-    for name in ("episodes", "seed", "threshold", "model", "scenario_set"):
+    for name in ("episodes", "seed", "threshold", "model", "scenario_set", "repeats"):
         v = getattr(args, name)
         if v is not None:
             over[name] = v
@@ -92,6 +92,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("--threshold", type=int, default=None, help="new pairs per DPO round (default 240)")
     p.add_argument("--dpo-rounds", type=int, default=None, help="maximum DPO rounds (default 3; -1: no limit)")
+    p.add_argument(
+        "--repeats", type=int, default=None,
+        help="windows per text per episode that form pairs (default 0: a text forms pairs once; docs/loop.md)",
+    )  # fmt: skip
     p.add_argument(
         "--scenario-set",
         choices=("factored", "direction"),

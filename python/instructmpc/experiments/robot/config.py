@@ -36,6 +36,8 @@ class RobotExperimentConfig:
         pairs_per_step: pairs per revealed step and module (the closest scenario against the
             ones the model ranked highest among the worse).
         balance: class-balance each round's pairs over the chosen scenario.
+        repeats: the loop's rule for texts that repeat (``im.InstructMPC(repeats=...)``): 0, the
+            committed run's, forms pairs at the first window a text is ever seen in.
         history_episodes: simulated historical episodes the scenario library is estimated from.
         heldout_episodes: episodes of the held-out (and of the training) paraphrase families
             used to measure p(true scenario) and accuracy before and after each round.
@@ -63,6 +65,7 @@ class RobotExperimentConfig:
     max_warmup_episodes: int = 8
     pairs_per_step: int = 2
     balance: bool = True
+    repeats: int = 0
     history_episodes: int = 200
     heldout_episodes: int = 2
     lead_steps: int = 1
@@ -87,7 +90,7 @@ class RobotExperimentConfig:
             "ogd_basis_episodes",
         ):
             check_int(name, getattr(self, name))
-        for name in ("max_warmup_episodes", "heldout_episodes", "lead_steps"):
+        for name in ("max_warmup_episodes", "heldout_episodes", "lead_steps", "repeats"):
             check_int(name, getattr(self, name), minimum=0)
         check_int("dpo_rounds", self.dpo_rounds, minimum=0, allow_none=True)
         if self.horizon > self.T:

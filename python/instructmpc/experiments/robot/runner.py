@@ -112,6 +112,7 @@ class RobotExperiment:
                     "out", f"{self.run_dir} holds a previous run; pass --resume to continue it or choose another --out"
                 )
             saved = json.loads(state_path.read_text())
+            saved.get("config", {}).setdefault("repeats", 0)  # runs made before the field: the rule they used
             if saved.get("config") != config.to_json():
                 raise InvalidArgumentError("config", "--resume with a different configuration than the saved run")
             self.state = saved
@@ -185,6 +186,7 @@ class RobotExperiment:
                 pair_rule="hardest",
                 pairs_per_step=cfg.pairs_per_step,
                 balance=cfg.balance,
+                repeats=cfg.repeats,
                 episode_length=cfg.T,
                 train_backend=self._train_backend(),
             )
