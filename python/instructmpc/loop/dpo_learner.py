@@ -25,7 +25,7 @@ from typing import Any, Literal, cast
 import numpy as np
 from numpy.typing import NDArray
 
-from ..errors import InvalidArgumentError, LoopStateError, TrainingFailedWarning, check_int
+from ..errors import InvalidArgumentError, LoopStateError, TrainingFailedWarning, check_int, check_real
 from ..finetune.dpo import DpoSettings
 from ..finetune.pairs import PreferencePair, preference_pairs
 from ..l2d.backend import ScoringBackend, TrainableBackend, is_served
@@ -60,6 +60,10 @@ class DpoLearnerSettings:
         repeats: windows per text per episode that form pairs, and per text the most recent
             windows a round trains on (>= 1, :mod:`.repeats`); 0: a text forms pairs only at the
             first window it is ever seen in (the rule of earlier versions; ``seen.jsonl``).
+        validation: the share of distinct texts held out of every round to validate it on
+            (``[0, 0.9]``, :mod:`.round_check`; ``None`` or 0: rounds are not validated).
+        tolerance: a round is rejected when the held-out preference accuracy falls by more than
+            this (``[0, 1]``).
     """
 
     threshold: int = 240
@@ -71,6 +75,8 @@ class DpoLearnerSettings:
     balance: bool = False
     replay: int | None = None
     repeats: int = 4
+    validation: float | None = 0.2
+    tolerance: float = 0.02
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__  # frozen: the checked values replace the given ones
@@ -79,6 +85,9 @@ class DpoLearnerSettings:
         set_(self, "pairs_per_step", check_int("pairs_per_step", self.pairs_per_step, allow_none=True))
         set_(self, "replay", check_int("replay", self.replay, allow_none=True))
         set_(self, "repeats", check_int("repeats", self.repeats, minimum=0))
+        if self.validation is not None:
+            set_(self, "validation", check_real("validation", self.validation, minimum=0.0, maximum=0.9))
+        set_(self, "tolerance", check_real("tolerance", self.tolerance, minimum=0.0, maximum=1.0))
         if self.training not in ("inline", "background"):
             raise InvalidArgumentError("training", f"must be 'inline' or 'background', got {self.training!r}")
         if self.pair_rule not in ("hardest", "best_vs_rest", "all"):
@@ -95,6 +104,7 @@ class DpoLearnerSettings:
             "threshold": self.threshold, "rounds": self.rounds, "training": self.training,
             "pair_rule": self.pair_rule, "pairs_per_step": self.pairs_per_step, "balance": self.balance,
             "replay": self.replay, "repeats": self.repeats,
+            "validation": self.validation, "tolerance": self.tolerance,
             "dpo": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self.dpo).items()},
         }  # fmt: skip
 
@@ -319,6 +329,7 @@ class DpoLearner:
         kw: dict[str, Any] = {
             "round_index": r, "replay": s.replay, "balance": s.balance, "pairs_total": self.pairs,
             "per_text": s.repeats or None, "counted_pairs": self.counted_pairs,
+            "validation": s.validation, "tolerance": s.tolerance,
             "adapter_dir": self._run.adapter_dir(r),
         }  # fmt: skip
         if s.training == "background":
@@ -353,6 +364,7 @@ class DpoLearner:
                 "counted_pairs": self.counted_pairs,
                 "seconds": res.seconds,
                 "metrics": res.metrics,
+                "validation": None if res.check is None else res.check.as_json(),
             }
         )
         if swap and res.adapter is not None:

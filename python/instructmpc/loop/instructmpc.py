@@ -83,6 +83,10 @@ class InstructMPC:
             round trains on each text's ``repeats`` most recent windows; ``threshold`` counts the
             pairs of each text's first window per episode (``docs/loop.md``, "Texts that repeat").
             ``0``: a text forms pairs only the first time it is seen (the rule of earlier runs).
+        validation, tolerance: the share of distinct store texts held out of every round; a round
+            whose preference accuracy on them falls by more than ``tolerance`` is rejected (the
+            previous adapter stays; the round counts toward ``rounds``; ``docs/loop.md``,
+            "Rounds that are validated"). ``validation=None``: rounds are not validated.
         episode_length: steps per episode, if known: forecasts are then truncated to the steps
             left (the controller ignores disturbances past the episode's end).
         train_backend: for an L2D that scores with a served model (``model="http://..."``): a
@@ -112,6 +116,8 @@ class InstructMPC:
         balance: bool = False,
         replay: int | None = None,
         repeats: int = 4,
+        validation: float | None = 0.2,
+        tolerance: float = 0.02,
         episode_length: int | None = None,
         train_backend: ScoringBackend | None = None,
         gate: TrustGate | None = None,
@@ -135,7 +141,7 @@ class InstructMPC:
         settings = DpoLearnerSettings(
             threshold=threshold, rounds=rounds, dpo=DpoSettings() if dpo is None else dpo, training=training,
             pair_rule=pair_rule, pairs_per_step=pairs_per_step, balance=balance, replay=replay,
-            repeats=repeats,
+            repeats=repeats, validation=validation, tolerance=tolerance,
         )  # fmt: skip
         self.episode_length = check_int("episode_length", episode_length, allow_none=True)
         if training == "background" and run_dir is None:

@@ -4,7 +4,9 @@ A round fine-tunes every module with pairs on the pairs chosen by :func:`select_
 whole store, or its ``replay`` most recent pairs; optionally class-balanced over the chosen
 scenario), the reference model being the model at the round's start (the DPO engines of
 :mod:`instructmpc.finetune.dpo`). The new adapter is written atomically to
-``run_dir/adapters/round-NNNN``.
+``run_dir/adapters/round-NNNN``. With ``validation`` a fixed share of the store's distinct texts
+never trains, and a round that lowers the preference accuracy on them is rejected
+(:mod:`.round_check`).
 
 - ``inline``: the round runs inside :meth:`InstructMPC.observe`, so the experiment is
   deterministic (the next ``act`` uses the new adapter).
@@ -27,6 +29,7 @@ import numpy as np
 
 from ..finetune.dpo import DpoSettings
 from ..finetune.pairs import PreferencePair
+from .round_check import RoundCheck, preference_accuracy, split_heldout
 
 __all__ = ["BackgroundTrainer", "RoundResult", "recent_windows", "run_round", "select_pairs"]
 
@@ -84,13 +87,22 @@ def recent_windows(pairs: Sequence[PreferencePair], n: int) -> list[PreferencePa
 
 
 class RoundResult:
-    """What one round produced: its index, per-module metrics and the adapter directory."""
+    """What one round produced: its index, per-module metrics, the adapter directory and the
+    round's validation (``None`` without held-out texts)."""
 
-    def __init__(self, round_index: int, metrics: dict[str, Any], adapter: Path | None, seconds: float) -> None:
+    def __init__(
+        self,
+        round_index: int,
+        metrics: dict[str, Any],
+        adapter: Path | None,
+        seconds: float,
+        check: RoundCheck | None = None,
+    ) -> None:
         self.round_index = round_index
         self.metrics = metrics
         self.adapter = adapter
         self.seconds = seconds
+        self.check = check
 
 
 def run_round(
@@ -105,17 +117,24 @@ def run_round(
     pairs_total: int,
     per_text: int | None = None,
     counted_pairs: int | None = None,
+    validation: float | None = None,
+    tolerance: float = 0.0,
 ) -> RoundResult:
-    """Train every module that has pairs (in place, on the modules' shared backend), then save
-    the adapter to ``adapter_dir`` (if given). Returns the round's result."""
-    from ..finetune.dpo import dpo_round, dpo_round_modules, save_adapter
+    """Train every module that has pairs (in place, on the modules' shared backend), validate the
+    round on the held-out texts (``validation``: :mod:`.round_check`; a rejected round's weights
+    go back to the previous ones), then save the adapter to ``adapter_dir`` (if given). Returns
+    the round's result."""
+    from ..finetune.dpo import attach_lora, dpo_round, dpo_round_modules, save_adapter
 
     t0 = time.perf_counter()
     metrics: dict[str, Any] = {}
+    split = {name: split_heldout(stores[name].pairs(), validation) for name in modules}
+    if not any(train for train, _ in split.values()):  # too few texts to hold any out
+        split = {name: (stores[name].pairs(), []) for name in modules}
     parts = []
     for name, module in modules.items():
         chosen = select_pairs(
-            stores[name].pairs(),
+            split[name][0],
             replay=replay,
             balance=balance,
             limit=settings.max_pairs,
@@ -125,6 +144,12 @@ def run_round(
         if chosen:
             parts.append((name, module, chosen))
     backend = parts[0][1].backend if parts else None
+    held = {name: h for name, (_, h) in split.items() if h}
+    before = preference_accuracy(modules, held) if held and parts else None
+    snapshot = None
+    if before is not None and backend is not None:
+        model = attach_lora(backend, settings)  # what training attaches too (a fresh LoRA is zero)
+        snapshot = {n: q.detach().clone() for n, q in model.named_parameters() if "lora_" in n}
     single = all(len(m.backend.encode(c)) == 1 for _, m, _ in parts for c in m.candidates) if parts else False
     if len(parts) > 1 and settings.engine == "prompt_shared" and single:
         # one round over all modules, steps interleaved: no module's training comes last
@@ -137,15 +162,35 @@ def run_round(
         for name, module, chosen in parts:
             m = dpo_round(module, chosen, settings, round_index=round_index, pairs_in_store=len(stores[name]))
             metrics[name or "l2d"] = asdict(m)
+    check = None
+    if before is not None and snapshot is not None and backend is not None:
+        after = preference_accuracy(modules, held)  # the same held-out pairs as before
+        after_acc = before[0] if after is None else after[0]
+        check = RoundCheck(before[0], after_acc, before[1], tolerance, after_acc < before[0] - tolerance)
+        if check.rejected:
+            _restore_lora(backend, snapshot, modules)
     seconds = time.perf_counter() - t0
     path = None
     if adapter_dir is not None and backend is not None:
         meta = {
             "round": round_index, "pairs_in_store": pairs_total, "counted_pairs": counted_pairs,
-            "seconds": seconds, "metrics": metrics,
+            "seconds": seconds, "metrics": metrics, "validation": None if check is None else check.as_json(),
         }  # fmt: skip
         path = save_adapter(backend, adapter_dir, meta)
-    return RoundResult(round_index, metrics, path, seconds)
+    return RoundResult(round_index, metrics, path, seconds, check)
+
+
+def _restore_lora(backend: Any, snapshot: dict[str, Any], modules: dict[str, Any]) -> None:
+    """Put the LoRA weights of ``snapshot`` back into ``backend.model`` (a rejected round)."""
+    import torch
+
+    with torch.no_grad():
+        for n, q in backend.model.named_parameters():
+            if n in snapshot:
+                q.copy_(snapshot[n])
+    backend.invalidate()
+    for m in modules.values():
+        m.clear_cache()
 
 
 def _training_copy(modules: dict[str, Any]) -> dict[str, Any]:

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from ...errors import OutputDirError
+from ..compat import with_added_fields
 from .config import LM_METHODS, METHODS, NO_LM_METHODS, EnergyConfig
 from .contexts import EVENT_NAMES, SCENARIO_NAMES, WEATHER
 from .data import build_data
@@ -80,7 +81,8 @@ def prepare_out(out: Path, state: dict[str, Any], *, overwrite: bool, resume: bo
         if not st.exists():
             raise OutputDirError("out", f"{out} holds no run to resume (no state.json)")
         old = json.loads(st.read_text(encoding="utf-8"))
-        old.get("config", {}).setdefault("repeats", 0)  # runs made before the field: the rule they used
+        if "config" in old:  # a run made before a field existed: the value it used
+            old["config"] = with_added_fields(old["config"])
         if old != state:
             diff = sorted(k for k in set(old) | set(state) if old.get(k) != state.get(k))
             cfg = sorted(
@@ -284,6 +286,7 @@ def _run(args: argparse.Namespace) -> int:
         dpo_steps=args.dpo_steps if args.dpo_steps is not None else EnergyConfig.dpo_steps,
         dpo_batch=args.dpo_batch,
         repeats=args.repeats,
+        validation=args.validation,
     )
     out = Path(args.out)
     run = run_experiment(
@@ -325,6 +328,12 @@ def register(subparsers: Any) -> None:
         type=int,
         default=0,
         help="windows per text per day that form pairs (default 0: a text forms pairs once; docs/loop.md)",
+    )
+    p.add_argument(
+        "--validation",
+        type=float,
+        default=None,
+        help="share of store texts each DPO round is validated on (default: none; docs/loop.md)",
     )
     p.add_argument("--dpo-threshold", type=int, default=None,
                    help=f"new pairs per DPO round, rounds repeat (default {EnergyConfig.dpo_threshold})")  # fmt: skip

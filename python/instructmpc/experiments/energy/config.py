@@ -56,8 +56,9 @@ class EnergyConfig:
         dpo_steps: optimizer steps per module and round; dpo_batch: contexts per step.
         dpo_learning_rate, dpo_beta: DPO settings of a round.
         dpo_max_pairs: pairs a round samples per module (``None``: all selected).
-        pair_rule, pairs_per_step, balance, replay, repeats: the loop's pair selection (see
-            docs/loop.md; ``repeats=0``, the committed run's rule: a text forms pairs once).
+        pair_rule, pairs_per_step, balance, replay, repeats, validation: the loop's pair selection
+            and round validation (see docs/loop.md; ``repeats=0`` and ``validation=None``, the
+            committed run's: a text forms pairs once, rounds are not validated).
         few_shot: put the family-0 few-shot examples before the query.
         model: local checkpoint path (``None``: the bundled SmolLM2-135M).
     """
@@ -85,6 +86,7 @@ class EnergyConfig:
     balance: bool = False
     replay: int | None = None
     repeats: int = 0
+    validation: float | None = None
     few_shot: bool = False
     model: str | None = None
     battery: RintParams = field(default_factory=RintParams)
@@ -107,6 +109,8 @@ class EnergyConfig:
             )
         check_int("burn_in_days", self.burn_in_days)
         check_int("repeats", self.repeats, minimum=0)
+        if self.validation is not None:
+            check_real("validation", self.validation, minimum=0.0, maximum=0.9)
 
     def to_json(self) -> dict[str, Any]:
         """A JSON-able dict of every field (nested dataclasses as dicts)."""

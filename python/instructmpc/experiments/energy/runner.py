@@ -300,6 +300,7 @@ class Experiment:
             balance=c.balance,
             replay=c.replay,
             repeats=c.repeats,
+            validation=c.validation,
             train_backend=self.train_backend(joint),
         )
 

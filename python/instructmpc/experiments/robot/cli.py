@@ -26,7 +26,7 @@ def _run(args: argparse.Namespace) -> int:
 
     cfg = RobotExperimentConfig.quick() if args.quick else RobotExperimentConfig()
     over: dict[str, Any] = {}
-    for name in ("episodes", "seed", "threshold", "model", "scenario_set", "repeats"):
+    for name in ("episodes", "seed", "threshold", "model", "scenario_set", "repeats", "validation"):
         v = getattr(args, name)
         if v is not None:
             over[name] = v
@@ -95,6 +95,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument(
         "--repeats", type=int, default=None,
         help="windows per text per episode that form pairs (default 0: a text forms pairs once; docs/loop.md)",
+    )  # fmt: skip
+    p.add_argument(
+        "--validation", type=float, default=None,
+        help="share of store texts each DPO round is validated on (default: none, the committed run's; docs/loop.md)",
     )  # fmt: skip
     p.add_argument(
         "--scenario-set",

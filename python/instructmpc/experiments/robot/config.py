@@ -38,6 +38,8 @@ class RobotExperimentConfig:
         balance: class-balance each round's pairs over the chosen scenario.
         repeats: the loop's rule for texts that repeat (``im.InstructMPC(repeats=...)``): 0, the
             committed run's, forms pairs at the first window a text is ever seen in.
+        validation: the share of store texts each DPO round is validated on (``None``, the committed
+            run's: rounds are not validated; ``im.InstructMPC(validation=...)``).
         history_episodes: simulated historical episodes the scenario library is estimated from.
         heldout_episodes: episodes of the held-out (and of the training) paraphrase families
             used to measure p(true scenario) and accuracy before and after each round.
@@ -66,6 +68,7 @@ class RobotExperimentConfig:
     pairs_per_step: int = 2
     balance: bool = True
     repeats: int = 0
+    validation: float | None = None
     history_episodes: int = 200
     heldout_episodes: int = 2
     lead_steps: int = 1
@@ -97,6 +100,8 @@ class RobotExperimentConfig:
             raise InvalidArgumentError("horizon", f"must be <= T = {self.T}, got {self.horizon}")
         if self.scenario_set not in ("factored", "direction"):
             raise InvalidArgumentError("scenario_set", f"must be 'factored' or 'direction', got {self.scenario_set!r}")
+        if self.validation is not None:
+            check_real("validation", self.validation, minimum=0.0, maximum=0.9)
         check_real("ogd_radius_scale", self.ogd_radius_scale, minimum=1.0)  # >= 1: the ball holds Θ_0
         check_real("distractor_prob", self.distractor_prob, minimum=0.0, maximum=1.0)
 

@@ -43,6 +43,7 @@ from ..._core import LqMpc
 from ..._durable import atomic_savez, atomic_write_text
 from ...control import perfect_predictions, zero_predictions
 from ...l2d.errors import InvalidArgumentError
+from ..compat import with_added_fields
 from ..progress import progress
 from . import application as R
 from . import scenarios as F
@@ -112,7 +113,8 @@ class RobotExperiment:
                     "out", f"{self.run_dir} holds a previous run; pass --resume to continue it or choose another --out"
                 )
             saved = json.loads(state_path.read_text())
-            saved.get("config", {}).setdefault("repeats", 0)  # runs made before the field: the rule they used
+            if "config" in saved:  # a run made before a field existed: the value it used
+                saved["config"] = with_added_fields(saved["config"])
             if saved.get("config") != config.to_json():
                 raise InvalidArgumentError("config", "--resume with a different configuration than the saved run")
             self.state = saved
@@ -187,6 +189,7 @@ class RobotExperiment:
                 pairs_per_step=cfg.pairs_per_step,
                 balance=cfg.balance,
                 repeats=cfg.repeats,
+                validation=cfg.validation,
                 episode_length=cfg.T,
                 train_backend=self._train_backend(),
             )
