@@ -79,9 +79,12 @@ def write_outputs(exp: Any) -> dict[str, Any]:
             "loss_first",
             "loss_last",
             "reward_accuracy_last",
+            "validation",
         ]
     ]
     for r in rounds:
+        check = r.get("validation")  # the loop's round validation (docs/loop.md); None: not validated
+        verdict = "not validated" if not check else ("rejected" if check["rejected"] else "accepted")
         for mod, m in r["metrics"].items():
             rr.append(
                 [
@@ -94,6 +97,7 @@ def write_outputs(exp: Any) -> dict[str, Any]:
                     float(m["loss_first"]),
                     float(m["loss_last"]),
                     float(m["reward_accuracy_last"]),
+                    verdict,
                 ]
             )
     atomic_write_text(exp.out / "rounds.csv", _csv(rr))
