@@ -66,6 +66,7 @@ __all__ = [
     "TooManySubscribersError",
     "TornLineWarning",
     "TrainingFailedWarning",
+    "UnfinishedEpisodeWarning",
     "check_bool",
     "check_int",
     "check_real",
@@ -387,6 +388,11 @@ class RunDirMismatchError(LoopError, InvalidArgumentError):
 
 class TrainingFailedWarning(InstructMPCWarning, RuntimeWarning):
     """A DPO round failed; control went on with the previous adapter and the pairs are kept."""
+
+
+class UnfinishedEpisodeWarning(InstructMPCWarning, UserWarning):
+    """A reopened run directory stopped in mid-episode: that episode's pairs and the rounds trained
+    on them were moved to ``run_dir/discarded/`` (the episode restarts from its start state)."""
 
 
 # -- applications and tools ----------------------------------------------------------------

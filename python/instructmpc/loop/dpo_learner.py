@@ -10,7 +10,9 @@ control goes on with the previous adapter); its adapter is installed where scori
 A round that fails does not stop control: a :class:`TrainingFailedWarning`, the pairs stay,
 the next attempt comes after ``threshold`` more pairs. A round killed with the process leaves
 no complete adapter directory, so it is not counted: after a restart it is redone as soon as the
-next new pairs arrive (the round is due again then, not at the first observation).
+next new pairs arrive (the round is due again then, not at the first observation). An episode the
+run did not finish is taken back to its start on reopening (:mod:`.resume`): its pairs and the
+rounds trained on them are moved aside, so that its replay does not score with what it taught.
 """
 
 from __future__ import annotations
@@ -24,13 +26,14 @@ from typing import Any, Literal, cast
 import numpy as np
 from numpy.typing import NDArray
 
-from ..errors import InvalidArgumentError, LoopStateError, TrainingFailedWarning, check_int
+from ..errors import InvalidArgumentError, LoopStateError, TrainingFailedWarning, UnfinishedEpisodeWarning, check_int
 from ..finetune.dpo import DpoSettings
 from ..finetune.pairs import PreferencePair, preference_pairs
 from ..l2d.backend import ScoringBackend, TrainableBackend, is_served
 from ..l2d.core import LanguageToDistribution
 from ..l2d.joint import JointL2D
 from .forecast import Forecast
+from .resume import base_weights
 from .rundir import MemoryRunDir, PairStore, RunStorage, SeenContexts
 from .steps import RevealedWindow, StepRecord
 from .training import BackgroundTrainer, RoundResult, run_round
@@ -160,15 +163,27 @@ class DpoLearner:
 
     # -- the Learner protocol -------------------------------------------------------------
     def resume(self, run: RunStorage) -> int:
-        """Open ``loop.json``, the stores and the seen contexts in ``run`` and load the newest
-        complete adapter; returns the episodes ended. Background rounds need ``run`` on disk (the
-        adapter is handed over there; :class:`~instructmpc.InstructMPC` checks it)."""
+        """Open ``loop.json`` in ``run``, take the episode that was not finished back to its start
+        (:func:`~instructmpc.loop.resume.discard_unfinished`: its pairs, the seen contexts it added
+        and the rounds trained on its pairs are moved to ``run_dir/discarded/``, with an
+        :class:`~instructmpc.errors.UnfinishedEpisodeWarning`), open the stores and the seen
+        contexts and load the newest remaining adapter; returns the episodes ended. Background
+        rounds need ``run`` on disk (the adapter is handed over there; :class:`~instructmpc.InstructMPC`
+        checks it)."""
         explicit = None if self.joint is None else self.joint.explicit
         run.open_loop(self.modules, self.settings.as_json(), explicit)
         self._run = run
+        discard = run.discard_unfinished(list(self.modules))
+        if not discard.empty:
+            warnings.warn(
+                f"{run.path}: {discard.describe()}; replaying episode {discard.episodes} starts from the "
+                "state it started with",
+                UnfinishedEpisodeWarning,
+                stacklevel=3,
+            )
         self._stores = run.pair_stores(list(self.modules))
         self._seen = run.seen_contexts()
-        self._restore_adapter()
+        self._restore_adapter(dropped=bool(discard.rounds))
         return run.episodes
 
     def before_act(self) -> None:
@@ -329,10 +344,14 @@ class DpoLearner:
             if start_next:  # pairs that arrived during the round may already make the next one due
                 self._maybe_train()
 
-    def _restore_adapter(self) -> None:
-        """On reopening a run directory: load the newest complete adapter."""
+    def _restore_adapter(self, dropped: bool = False) -> None:
+        """On reopening a run directory: load the newest complete adapter. ``dropped``: rounds
+        were discarded; if none is left the model goes back to its base weights (a model of this
+        process may hold a discarded round's adapter)."""
         rounds = self._run.rounds()
         if not rounds:
+            if dropped:  # a model of this process may hold a discarded round's adapter
+                base_weights(self.modules.values(), served=self._served, where=self._run.path)
             return
         if self._served and self.train_backend is None:
             warnings.warn(

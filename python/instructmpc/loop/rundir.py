@@ -12,9 +12,17 @@ Layout of ``run_dir``::
                            (round metrics); written to a temporary sibling and renamed
     head.npz               an AffineHead's state (Θ, τ, pending gradients; atomic rewrite); a
                            head's run directory holds only this file
+    discarded/<stamp>/     what a resume set aside (:mod:`.resume`): an unfinished episode's
+                           pairs and seen contexts, the adapters of the rounds trained on them
 
 The rounds done are the complete adapter directories: a crash during a round leaves no
 ``round-N`` and the round is redone; a crash after the rename keeps it.
+
+At every episode end ``loop.json`` also records where the next episode starts (the seen
+contexts and the pairs of each store then: ``episode_start``). On reopening, the episode that
+was not finished is taken back to that start (:func:`~instructmpc.loop.resume.discard_unfinished`):
+its pairs, the seen contexts it added and the rounds that counted its pairs are moved to
+``discarded/``, so that replaying it uses the adapter it started with.
 
 Two kinds with one interface (:class:`RunStorage`): :class:`RunDir` on disk, and
 :class:`MemoryRunDir` (``run_dir=None``) that keeps the same things in memory, so that nothing
@@ -42,6 +50,7 @@ from ..finetune.store import PreferenceStore
 
 if TYPE_CHECKING:
     from ..l2d.core import LanguageToDistribution
+    from .resume import Discard
 
 __all__ = [
     "MemoryPairStore",
@@ -172,6 +181,9 @@ class _SeenFile:
     def __contains__(self, context: object) -> bool:
         return context in self._seen
 
+    def __len__(self) -> int:
+        return len(self._seen)
+
     def _load(self) -> set[str]:
         if not self.path.exists():
             self.path.touch()
@@ -248,6 +260,11 @@ class RunStorage(Protocol):
         """Record that ``n`` episodes have ended."""
         ...
 
+    def discard_unfinished(self, modules: Sequence[str]) -> Discard:
+        """Take the episode that was not finished back to its start (before the stores and the
+        seen contexts are opened): see :func:`~instructmpc.loop.resume.discard_unfinished`."""
+        ...
+
     def pair_stores(self, modules: Sequence[str]) -> dict[str, PairStore]:
         """``{module: store}``, one store per module (``""`` for a single L2D)."""
         ...
@@ -289,6 +306,10 @@ class RunDir:
         self._path.mkdir(parents=True, exist_ok=True)
         self.meta: dict[str, Any] = {}
         self.adapters = self._path / "adapters"
+        # the stores and seen contexts handed out: their sizes mark where the next episode starts
+        self._open_stores: dict[str, PreferenceStore] = {}
+        self._open_seen: _SeenFile | None = None
+        self.last_discard: Discard | None = None
 
     @property
     def path(self) -> Path:
@@ -324,19 +345,36 @@ class RunDir:
         return int(self.meta.get("episodes", 0))
 
     def set_episodes(self, n: int) -> None:
-        """Record ``n`` episodes ended in ``loop.json``."""
+        """Record ``n`` episodes ended in ``loop.json``, with where episode ``n`` starts (the
+        number of seen contexts and of pairs in each store handed out): ``episode_start``."""
         self.meta["episodes"] = int(n)
+        if self._open_seen is not None:
+            self.meta["episode_start"] = {
+                "episode": int(n),
+                "seen": len(self._open_seen),
+                "pairs": {f: len(s) for f, s in self._open_stores.items()},
+            }
         self.save()
+
+    def discard_unfinished(self, modules: Sequence[str]) -> Discard:
+        """:func:`~instructmpc.loop.resume.discard_unfinished` on this directory's stores; the
+        result is also kept as :attr:`last_discard`."""
+        from .resume import discard_unfinished
+
+        self.last_discard = discard_unfinished(self, [_store_file(m, modules) for m in modules])
+        return self.last_discard
 
     # -- pairs and seen contexts ----------------------------------------------------------
     def pair_stores(self, modules: Sequence[str]) -> dict[str, PairStore]:
         """One :class:`~instructmpc.finetune.PreferenceStore` per module (``pairs.jsonl``, or
         ``pairs-<module>.jsonl`` for a JointL2D's modules)."""
-        return {name: PreferenceStore(self._path / _store_file(name, modules)) for name in modules}
+        self._open_stores = {_store_file(m, modules): PreferenceStore(self._path / _store_file(m, modules)) for m in modules}
+        return {m: self._open_stores[_store_file(m, modules)] for m in modules}
 
     def seen_contexts(self) -> SeenContexts:
         """``seen.jsonl`` (created if missing; a torn last line is dropped with a warning)."""
-        return _SeenFile(self._path / _SEEN)
+        self._open_seen = _SeenFile(self._path / _SEEN)
+        return self._open_seen
 
     # -- adapters -------------------------------------------------------------------------
     def adapter_dir(self, round_index: int) -> Path:
@@ -404,6 +442,12 @@ class MemoryRunDir:
     def set_episodes(self, n: int) -> None:
         """Record that ``n`` episodes have ended."""
         self.meta["episodes"] = int(n)
+
+    def discard_unfinished(self, modules: Sequence[str]) -> Discard:
+        """Nothing to take back: a run in memory never outlives its episode."""
+        from .resume import Discard
+
+        return Discard(self.episodes)
 
     def pair_stores(self, modules: Sequence[str]) -> dict[str, PairStore]:
         """One :class:`MemoryPairStore` per module."""
