@@ -283,7 +283,9 @@ def test_sigkill_mid_run_loses_no_reported_pair(tmp_path) -> None:  # type: igno
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # a torn last line may be reported
         again = im.InstructMPC(mpc, fresh, run_dir, threshold=40, rounds=1)
-    assert again.pairs >= reported
+    # the killed episode's pairs were moved to discarded/ (tests/loop/test_resume_leak.py), not lost
+    moved = sum(len(f.read_text().splitlines()) for f in run_dir.glob("discarded/*/pairs.jsonl"))
+    assert again.pairs + moved >= reported
     lines = (run_dir / "pairs.jsonl").read_text().splitlines()
     assert len(lines) == again.pairs  # no duplicate, nothing torn left behind
     assert again.rounds_done == 0  # the round was killed: no half-written adapter counts as a round

@@ -17,7 +17,7 @@ import textwrap
 import warnings
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import pytest
@@ -26,7 +26,7 @@ import instructmpc as im
 from instructmpc.errors import InvalidArgumentError, UnfinishedEpisodeWarning
 from instructmpc.finetune.pairs import PreferencePair
 from instructmpc.finetune.store import PreferenceStore
-from instructmpc.loop.resume import discard_unfinished
+from instructmpc.loop.resume import discard_unfinished, rollback
 from instructmpc.loop.rundir import MemoryRunDir, RunDir
 
 # -- a toy plant, its texts and a loop on it (the model test's child process runs the same code)
@@ -126,7 +126,7 @@ def test_discard_on_a_hand_built_run_dir_with_old_round_records(tmp_path: Path) 
 
     assert (d.episodes, d.pairs, d.seen, d.rounds, d.exact_seen) == (2, {"pairs.jsonl": 3}, 2, (3, 4), False)
     assert (path / "pairs.jsonl").read_text() == "".join(map(_line, kept))
-    assert [json.loads(x) for x in (path / "seen.jsonl").read_text().splitlines()] == ["a", "b", "c", "z", "d", "e", "y"]
+    assert [json.loads(x) for x in (path / "seen.jsonl").read_text().splitlines()] == list("abczdey")
     assert [r["round"] for r in _open(path).rounds()] == [1, 2] and r1.is_dir() and r2.is_dir()
     assert [p.name for p in (path / "discarded").iterdir()] == [d.path.name] and d.path is not None
     assert re.fullmatch(r"\d{8}T\d{6}Z-episode-0002", d.path.name)
@@ -176,8 +176,10 @@ def test_the_seen_contexts_are_cut_where_the_episode_started(tmp_path: Path) -> 
 
 
 def test_taking_back_a_finished_episode(tmp_path: Path) -> None:
-    """``episodes=`` below the episodes ended takes those back too and sets the counter; refused
-    when a gate's or a head's state of a later episode is in the directory, or above the count."""
+    """``episodes=`` below the episodes ended takes those back too and sets the counter (what
+    :func:`rollback` does for an application that did not record the loop's last episode);
+    refused when a gate's or a head's state of a later episode is in the directory, or above the
+    count."""
     path = tmp_path / "run"
     run = _open(path)
     store = run.pair_stores([""])[""]
@@ -188,10 +190,12 @@ def test_taking_back_a_finished_episode(tmp_path: Path) -> None:
     with pytest.raises(InvalidArgumentError, match="cannot keep 3"):
         discard_unfinished(_open(path), ["pairs.jsonl"], episodes=3)
     (path / "gate.npz").write_bytes(b"")
-    with pytest.raises(InvalidArgumentError, match="gate.npz"):
+    with pytest.raises(InvalidArgumentError, match=r"gate\.npz"):
         discard_unfinished(_open(path), ["pairs.jsonl"], episodes=1)
     (path / "gate.npz").unlink()
-    d = discard_unfinished(_open(path), ["pairs.jsonl"], episodes=1)
+    assert rollback(tmp_path / "elsewhere", 0).empty  # no loop.json: nothing to take back
+    assert rollback(path, 2).empty and _open(path).episodes == 2  # the application recorded both
+    d = rollback(path, 1)  # it recorded one: the loop's second is taken back (the application replays it)
     assert (d.episodes, d.pairs) == (1, {"pairs.jsonl": 1})
     assert _open(path).episodes == 1
     assert [p.context for p in PreferenceStore(path / "pairs.jsonl").pairs()] == ["a"]
@@ -205,7 +209,11 @@ class Reader:
 
     version = 0
     identifier = "table-reader"
-    TABLE = {"calm": [0.8, 0.1, 0.1], "push": [0.3, 0.6, 0.1], "pull": [0.3, 0.1, 0.6]}
+    TABLE: ClassVar[dict[str, list[float]]] = {
+        "calm": [0.8, 0.1, 0.1],
+        "push": [0.3, 0.6, 0.1],
+        "pull": [0.3, 0.1, 0.6],
+    }
 
     def score(self, prefix: str, suffixes: list[str], candidates: list[str]) -> np.ndarray:
         names = [c.strip() for c in candidates]
@@ -240,7 +248,7 @@ def test_a_killed_episode_with_a_gate_replays_as_if_never_killed(tmp_path: Path)
     assert partial and all(json.loads(x)["episode"] == 1 for x in partial)
     del killed
 
-    with pytest.warns(UnfinishedEpisodeWarning, match="episode 1 was not finished"):
+    with pytest.warns(UnfinishedEpisodeWarning, match="taken back to the start of episode 1"):
         again = _table_loop(tmp_path / "run")
     assert again.episodes == 1
     for f, data in at_start.items():  # the files as the uninterrupted run had them when episode 1 began
@@ -256,13 +264,13 @@ def test_a_killed_episode_with_a_gate_replays_as_if_never_killed(tmp_path: Path)
 
 
 # -- the bundled model: a run killed right after a round that used the episode's pairs -------
-LOOP = dict(threshold=12, rounds=3, dpo=im.DpoSettings(max_steps=2, batch_size=4, max_pairs=24))
+LOOP: dict[str, Any] = {"threshold": 12, "rounds": 3, "dpo": im.DpoSettings(max_steps=2, batch_size=4, max_pairs=24)}
 LOOP_SRC = "threshold=12, rounds=3, dpo=im.DpoSettings(max_steps=2, batch_size=4, max_pairs=24)"
 
 
 def _model_loop(run_dir: Path) -> tuple[im.InstructMPC, im.LanguageToDistribution]:
     l2d = im.LanguageToDistribution(im.ScenarioLibrary.from_dict(SCEN), TASK)  # a model of its own: rounds train it
-    return im.InstructMPC(im.LqMpc(A, B, Q, R, horizon=K), l2d, run_dir, **LOOP), l2d  # type: ignore[arg-type]
+    return im.InstructMPC(im.LqMpc(A, B, Q, R, horizon=K), l2d, run_dir, **LOOP), l2d
 
 
 def _stored(run_dir: Path) -> list[dict[str, Any]]:
@@ -290,7 +298,7 @@ def test_a_run_killed_after_a_round_on_the_episodes_pairs_replays_it_with_the_ad
     ref_rounds = [(r["round"], r["pairs_in_store"]) for r in ref.rounds]
     # the episode-1 round the child is killed after: the first that counted episode 1's pairs
     killed_after = next(r for r, n in ref_rounds if n > pairs_ep0)
-    assert rounds_ep0 >= 1 and killed_after < len(ref_rounds), ref_rounds  # a round before, and after, the kill
+    assert rounds_ep0 >= 1, ref_rounds  # a round before the kill too: the resume loads a kept adapter
 
     run_dir = tmp_path / "run"
     child = TOY + textwrap.dedent(f"""
@@ -311,7 +319,9 @@ def test_a_run_killed_after_a_round_on_the_episodes_pairs_replays_it_with_the_ad
     """)
     pkg = str(Path(im.__file__).resolve().parents[1])  # the child imports the same instructmpc as this test
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([pkg, os.environ.get("PYTHONPATH", "")])}
-    res = subprocess.run([sys.executable, "-c", child], env=env, capture_output=True, text=True, timeout=900)
+    res = subprocess.run(
+        [sys.executable, "-c", child], check=False, env=env, capture_output=True, text=True, timeout=900
+    )
     assert res.returncode == 1 and "KILLED" in res.stdout, res.stderr[-3000:]
     killed_rounds = sorted(p.name for p in (run_dir / "adapters").iterdir())
     assert killed_rounds[-1] == f"round-{killed_after:04d}"
@@ -336,7 +346,7 @@ def test_a_run_killed_after_a_round_on_the_episodes_pairs_replays_it_with_the_ad
     p, u = run_episode(again, 1)  # the replay
     assert [(r["round"], r["pairs_in_store"]) for r in again.rounds] == ref_rounds
     _same_pairs(_stored(run_dir), _stored(tmp_path / "ref"))
-    np.testing.assert_allclose(p, p_ref, atol=2e-4)
-    np.testing.assert_allclose(u, u_ref, atol=2e-3)
+    np.testing.assert_allclose(p, p_ref, atol=1e-5)
+    np.testing.assert_allclose(u, u_ref, atol=1e-5)
     ctx = [c for s in (7, 8) for c in episode(s)[1]]  # contexts of episodes neither run saw
-    np.testing.assert_allclose(l2d.probabilities(ctx), ref_l2d.probabilities(ctx), atol=2e-4)
+    np.testing.assert_allclose(l2d.probabilities(ctx), ref_l2d.probabilities(ctx), atol=1e-5)

@@ -176,8 +176,8 @@ class DpoLearner:
         discard = run.discard_unfinished(list(self.modules))
         if not discard.empty:
             warnings.warn(
-                f"{run.path}: {discard.describe()}; replaying episode {discard.episodes} starts from the "
-                "state it started with",
+                f"{run.path}: episode {discard.episodes} was not finished; {discard.describe()} (replaying it "
+                "starts from the state it started with)",
                 UnfinishedEpisodeWarning,
                 stacklevel=3,
             )

@@ -58,12 +58,12 @@ from ..finetune.pairs import PreferencePair
 from ..finetune.store import PreferenceStore
 from .affine_head import STATE_FILE as HEAD_FILE
 from .gate import GATE_FILE
+from .rundir import RunDir, _SeenFile
 
 if TYPE_CHECKING:
     from ..l2d.core import LanguageToDistribution
-    from .rundir import RunDir
 
-__all__ = ["DISCARDED", "Discard", "base_weights", "discard_unfinished"]
+__all__ = ["DISCARDED", "Discard", "base_weights", "discard_unfinished", "rollback"]
 
 #: The folder of a run directory that holds what resumes set aside.
 DISCARDED = "discarded"
@@ -103,8 +103,8 @@ class Discard:
             return "nothing to discard"
         rounds = f"round(s) {', '.join(map(str, self.rounds))}" if self.rounds else "no round"
         return (
-            f"episode {self.episodes} was not finished: its {sum(self.pairs.values())} pair(s), "
-            f"{self.seen} seen context(s) and {rounds} trained on them were moved to {self.path}"
+            f"the run was taken back to the start of episode {self.episodes}: its {sum(self.pairs.values())} "
+            f"pair(s), {self.seen} seen context(s) and {rounds} trained on them were moved to {self.path}"
         )
 
 
@@ -131,7 +131,8 @@ def discard_unfinished(run: RunDir, stores: Sequence[str], *, episodes: int | No
     """
     root = run.path
     ended = run.episodes
-    keep_episodes = ended if episodes is None else check_int("episodes", episodes, minimum=0)
+    checked = check_int("episodes", episodes, minimum=0, allow_none=True)
+    keep_episodes = ended if checked is None else checked
     if keep_episodes > ended:
         raise InvalidArgumentError("episodes", f"{root} has {ended} episode(s) ended; cannot keep {keep_episodes}")
     if keep_episodes < ended:
@@ -155,7 +156,7 @@ def discard_unfinished(run: RunDir, stores: Sequence[str], *, episodes: int | No
     # 1. the copies (and what they are) on disk first: nothing is lost if a crash follows
     manifest = {
         "format": "instructmpc.discarded/1",
-        "reason": "the run stopped in episode {0}; episode {0} restarts from its start".format(keep_episodes),
+        "reason": f"the run stopped in episode {keep_episodes}; episode {keep_episodes} restarts from its start",
         "episodes_ended": ended,
         "episodes_kept": keep_episodes,
         "pairs": moved_pairs,
@@ -186,6 +187,34 @@ def discard_unfinished(run: RunDir, stores: Sequence[str], *, episodes: int | No
             _write_lines(root / f, s.kept)
     _set_episodes(run, keep_episodes)
     return out
+
+
+def rollback(run_dir: str | os.PathLike[str], episodes: int) -> Discard:
+    """For an application that records its own episodes and replays the ones it did not record:
+    take the loop in ``run_dir`` back to the start of episode ``episodes`` when it has ended more
+    (a kill between the loop's ``end_episode()`` and the application's record of that episode).
+    Call it before the loop is built; the loop's own resume then finds nothing unfinished.
+
+    Args:
+        run_dir: the loop's run directory (nothing to do if it has no ``loop.json`` yet).
+        episodes: the episodes the application recorded (>= 0).
+
+    Returns:
+        the :class:`Discard` (empty if the loop has not ended more than ``episodes``).
+
+    Raises:
+        InvalidArgumentError: as :func:`discard_unfinished` (a gate's or a head's state there).
+    """
+    n = check_int("episodes", episodes, minimum=0)
+    assert n is not None  # not allow_none
+    path = Path(run_dir)
+    if not (path / "loop.json").is_file():
+        return Discard(n)
+    run = RunDir(path)
+    run.meta = json.loads((path / "loop.json").read_text(encoding="utf-8"))  # no fingerprint: nothing is scored
+    if run.episodes <= n:
+        return Discard(run.episodes)
+    return discard_unfinished(run, sorted(p.name for p in path.glob("pairs*.jsonl")), episodes=n)
 
 
 def base_weights(l2ds: Iterable[LanguageToDistribution], *, served: bool, where: Path | None) -> None:
@@ -264,8 +293,8 @@ def _rounds_after(run: RunDir, before: int) -> list[tuple[int, Path]]:
         meta = d / ADAPTER_META
         if meta.is_file() and (d / "adapter_model.safetensors").is_file():
             done.append((int(d.name[len("round-") :]), d, json.loads(meta.read_text(encoding="utf-8"))))
-    for i, (_, _, meta) in enumerate(done):
-        counted = meta.get("pairs_in_store")
+    for i, (_, _, record) in enumerate(done):
+        counted = record.get("pairs_in_store")
         if not isinstance(counted, int) or counted > before:  # no count: it cannot be shown to be clean
             return [(r, d) for r, d, _ in done[i:]]
     return []
@@ -273,8 +302,6 @@ def _rounds_after(run: RunDir, before: int) -> list[tuple[int, Path]]:
 
 def _split_seen(run: RunDir, episodes: int, pairs: dict[str, _Split]) -> tuple[list[bytes], list[bytes], bool]:
     """``seen.jsonl``'s lines kept and gone, and whether the cut is the recorded episode start."""
-    from .rundir import _SeenFile
-
     path = run.path / _SEEN
     if not path.exists():
         return [], [], True

@@ -368,8 +368,9 @@ class RunDir:
     def pair_stores(self, modules: Sequence[str]) -> dict[str, PairStore]:
         """One :class:`~instructmpc.finetune.PreferenceStore` per module (``pairs.jsonl``, or
         ``pairs-<module>.jsonl`` for a JointL2D's modules)."""
-        self._open_stores = {_store_file(m, modules): PreferenceStore(self._path / _store_file(m, modules)) for m in modules}
-        return {m: self._open_stores[_store_file(m, modules)] for m in modules}
+        files = {m: _store_file(m, modules) for m in modules}
+        self._open_stores = {f: PreferenceStore(self._path / f) for f in files.values()}
+        return {m: self._open_stores[f] for m, f in files.items()}
 
     def seen_contexts(self) -> SeenContexts:
         """``seen.jsonl`` (created if missing; a torn last line is dropped with a warning)."""

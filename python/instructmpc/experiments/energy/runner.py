@@ -23,7 +23,10 @@ bundled model (``train_backend``, as the robot runner does): each round's adapte
 server, or, if the server cannot take it, both loops score locally from then on.
 
 Every finished day is appended to ``<out>/lm_days.jsonl`` (fsync per line); ``resume`` keeps the
-finished days and reopens the loop's run directory (its pairs, rounds and newest adapter).
+finished days and reopens the loop's run directory (its pairs, rounds and newest adapter); the day
+in flight is run again from its start (its pairs and the rounds trained on them are moved to
+``loop/discarded/``, :mod:`instructmpc.loop.resume`, also when the loop had ended it but the journal
+had not recorded it).
 """
 
 from __future__ import annotations
@@ -328,6 +331,7 @@ class Experiment:
         """Both language-model passes, continuing from what ``journal`` holds. Returns timings and
         the learning loop's facts (rounds, pairs)."""
         from ...loop import InstructMPC
+        from ...loop.resume import rollback
 
         days = self.days
         contexts = [self.data.contexts[d].text for d in days]
@@ -367,15 +371,14 @@ class Experiment:
         # 2. closed-loop pass: one learning loop (scenario controller) + the CE row on the same model
         t2 = time.perf_counter()
         ce2, scn2 = self.controller("ce"), self.controller("scenario")
+        done = journal.done("closed_loop")
+        if run_dir is not None:  # a day the loop ended but the journal did not record is run again: from its start
+            back = rollback(run_dir, len(done))
+            if not back.empty:
+                log(f"resume: {back.describe()}")
         learner = self.learning_loop(joint, run_dir, scn2)
         follower = InstructMPC(ce2, joint, None, learning=False)
-        done = journal.done("closed_loop")
         todo = [i for i in range(len(days)) if i not in done]
-        if learner.episodes > len(done):
-            log(
-                f"resume: the loop had ended {learner.episodes} episodes, {len(done)} days were recorded; "
-                "the day in flight is run again with the model as it is now"
-            )
         bar = progress(len(todo), "closed loop", show)
         for i in todo:
             ts = time.perf_counter()
