@@ -26,7 +26,7 @@ import instructmpc as im
 from instructmpc.errors import InvalidArgumentError, UnfinishedEpisodeWarning
 from instructmpc.finetune.pairs import PreferencePair
 from instructmpc.finetune.store import PreferenceStore
-from instructmpc.loop.resume import discard_unfinished, rollback
+from instructmpc.loop.resume import base_weights, discard_unfinished, rollback
 from instructmpc.loop.rundir import MemoryRunDir, RunDir
 
 # -- a toy plant, its texts and a loop on it (the model test's child process runs the same code)
@@ -200,6 +200,32 @@ def test_taking_back_a_finished_episode(tmp_path: Path) -> None:
     assert _open(path).episodes == 1
     assert [p.context for p in PreferenceStore(path / "pairs.jsonl").pairs()] == ["a"]
     assert MemoryRunDir().discard_unfinished([""]).empty
+
+
+def test_with_every_round_discarded_a_model_of_this_process_drops_its_adapter() -> None:
+    """A model that holds a discarded round's LoRA (the same process reopening its run) goes back
+    to the base weights; a served model cannot be reset from here: a warning says so."""
+
+    class Peft:  # what base_weights recognises a peft model by
+        peft_config: ClassVar[dict[str, Any]] = {"default": {}}
+
+        def __init__(self, base: object) -> None:
+            self.base = base
+
+        def unload(self) -> object:
+            return self.base
+
+    base = object()
+    backend = SimpleNamespace(model=Peft(base), invalidated=0)
+    backend.invalidate = lambda: setattr(backend, "invalidated", backend.invalidated + 1)
+    cleared: list[str] = []
+    modules = [SimpleNamespace(backend=backend, clear_cache=lambda n=n: cleared.append(n)) for n in "ab"]
+    base_weights(modules, served=False, where=None)  # type: ignore[arg-type]
+    assert backend.model is base and backend.invalidated == 1 and cleared == ["a", "b"]
+    base_weights(modules, served=False, where=None)  # type: ignore[arg-type]
+    assert backend.model is base and backend.invalidated == 1  # a base model stays as it is
+    with pytest.warns(UnfinishedEpisodeWarning, match="restart it with the base model"):
+        base_weights(modules, served=True, where=None)  # type: ignore[arg-type]
 
 
 # -- a loop without a model: the gate's state is the episode's start state -------------------

@@ -11,6 +11,7 @@
 - :mod:`.gate`: the trust gate (a learned λ ∈ [0, 1] on the forecast; λ = 0 is classic MPC);
 - :mod:`.steps_rule`: the step sizes of the delayed projected step (paper, adaptive);
 - :mod:`.rundir`: what is stored where, resume (:class:`RunDir`, :class:`MemoryRunDir`);
+- :mod:`.resume`: an unfinished episode taken back to its start on reopening (no leak into its replay);
 - :mod:`.training`: pair selection for a round, inline and background rounds.
 
 :class:`JointL2D` (several L2D modules as one) lives in :mod:`instructmpc.l2d.joint`.
