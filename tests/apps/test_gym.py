@@ -323,13 +323,16 @@ def test_check_env_passes_with_only_the_documented_warning() -> None:
     assert len(msgs) >= 1 and all(ROBOT_ACTION_WARNING in m for m in msgs), msgs
     require("pvlib", "the energy extra")
 
-    def energy() -> None:
-        env = gym.make("instructmpc/BuildingEnergy-v0")
-        check_env(env.unwrapped)
-        env.reset(seed=1)
-        env.step(env.action_space.sample())
+    for action in ("u_g", "u"):
 
-    assert _gym_warnings(energy) == []
+        def energy(action: str = action) -> None:
+            env = gym.make("instructmpc/BuildingEnergy-v0", action=action)
+            assert env.action_space.shape == ((2,) if action == "u_g" else (1,))
+            check_env(env.unwrapped)
+            env.reset(seed=1)
+            env.step(env.action_space.sample())
+
+        assert _gym_warnings(energy) == [], action
 
 
 @pytest.mark.parametrize("kind", ["robot", "energy"])
@@ -373,6 +376,50 @@ def test_bad_input_raises_typed_errors_and_out_of_box_actions_are_clipped(kind: 
     # contexts given by a person are cleaned into the space
     obs, _ = env.reset(seed=0, options={"contexts": ["Böe\taus  Nordwest\n"] * n})
     assert obs["context"] == "Böe aus Nordwest" and env.observation_space.contains(obs)
+
+
+def test_energy_battery_only_action_is_u_with_no_grid_serve(energy_env) -> None:  # type: ignore[no-untyped-def]
+    """``action="u"``: ``[u]`` is the default layout's ``[u, 0]`` step for step, nothing is
+    grid-served, and the deficit the battery cannot give is bought by the plant's recourse."""
+    cfg = energy_env.config
+    env_u, env_ug = BuildingEnergyEnv(cfg, days=2, action="u"), BuildingEnergyEnv(cfg, days=2)
+    assert env_u.action_space.shape == (1,) and env_ug.action_space.shape == (2,)
+    obs_u, _ = env_u.reset(seed=0, options={"episode": 5})
+    obs_ug, _ = env_ug.reset(seed=0, options={"episode": 5})
+    rng = np.random.default_rng(3)
+    done = False
+    while not done:
+        u = float(rng.uniform(0.0, 1.0)) if rng.random() < 0.3 else 0.0
+        obs_u, r_u, done, _, info_u = env_u.step(np.array([u]))
+        obs_ug, r_ug, _, _, info_ug = env_ug.step(np.array([u, 0.0]))
+        assert r_u == r_ug and info_u["flows"] == info_ug["flows"] and info_u["clipped"] is False
+        assert all(np.array_equal(obs_u[k], obs_ug[k]) for k in obs_u)
+        assert info_u["flows"]["grid_serve"] == 0.0
+    # u = 0: the battery serves the deficits until it is empty, then the grid buys the rest
+    obs, _ = env_u.reset(seed=0, options={"episode": 5})
+    socs, deficits, served = [env_u.config.soc0], [], []
+    for _ in range(48):
+        price = float(obs["prices"][0])  # this hour's price
+        obs, r, *_, info = env_u.step(np.zeros(1))
+        fl = info["flows"]
+        assert fl["grid_charge"] == 0.0 and fl["grid_serve"] == 0.0
+        # the hour's purchases are the recourse alone (the settlement comes on top at the end)
+        assert -r - info.get("settlement", 0.0) == pytest.approx(price * fl["grid_deficit"], abs=1e-12)
+        socs.append(float(obs["soc"][0]))
+        deficits.append(fl["grid_deficit"])
+        served.append(max(0.0, fl["load"] - fl["pv"]))
+    empty = [i for i in range(48) if socs[i + 1] == 0.0]
+    assert empty, "the battery never ran empty: the recourse was not exercised"
+    for i in range(48):
+        if socs[i + 1] > 0.0 and served[i] < cfg.battery.max_discharge_kw * 0.9:
+            assert deficits[i] == 0.0, i  # the battery could give it: nothing bought
+    assert all(deficits[i] > 0.0 for i in empty if served[i] > 0.0)
+    env_u.reset()
+    with pytest.raises(ShapeError):
+        env_u.step(np.zeros(2))
+    with pytest.raises(InvalidArgumentError) as info_bad:
+        BuildingEnergyEnv(cfg, days=1, action="g")  # type: ignore[arg-type]
+    assert info_bad.value.argument == "action"
 
 
 def test_energy_start_option(energy_env) -> None:  # type: ignore[no-untyped-def]

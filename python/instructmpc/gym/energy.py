@@ -12,12 +12,14 @@ Units and shapes (``docs/energy.md``; SoC is a fraction of the 20 kWh capacity):
 - observation ``{"soc": (1,) in [0, 1], "hour": int 0..23, "prices": (h,) CNY/kWh of hours
   hour .. hour + h - 1 (the daily tariff repeats), "context": str}``; ``context`` is the day's
   text (weather forecast, load event, sometimes a news item).
-- action ``(2,) float64`` in ``[0, 1]²``: ``[u, g]`` = the grid-charging rate of the battery
-  (1 = ``max_grid_charge_kw``) and the grid-serve (SoC units per hour: load bought from the grid
-  directly, 1 = 20 kWh); the plant clips ``g`` to the hour's actual deficit, buys what the
-  battery cannot give (empty, or at its discharge limit) and spills what it cannot take, as in
-  :func:`~instructmpc.experiments.energy.simulate.simulate_day`. Finite values outside the box
-  are clipped (:func:`~instructmpc.gym.spaces.check_action`).
+- action (``action="u_g"``, the default) ``(2,) float64`` in ``[0, 1]²``: ``[u, g]`` = the
+  grid-charging rate of the battery (1 = ``max_grid_charge_kw``) and the grid-serve (SoC units
+  per hour: load bought from the grid directly, 1 = 20 kWh); the plant clips ``g`` to the hour's
+  actual deficit, buys what the battery cannot give (empty, or at its discharge limit) and spills
+  what it cannot take, as in :func:`~instructmpc.experiments.energy.simulate.simulate_day`.
+  ``action="u"``: ``(1,)`` in ``[0, 1]``, the battery's grid-charging rate alone; ``g = 0``, so
+  the battery serves every deficit it can and the plant's deficit recourse buys the rest. Finite
+  values outside the box are clipped (:func:`~instructmpc.gym.spaces.check_action`).
 - reward ``-`` the hour's grid purchases (CNY); the settlement ``(soc0 - x) E_cap p_valley / η``
   (refilling at night what was taken) ends the episode (``carry_soc=True``: the SoC carries over
   from day to day) or every day (``carry_soc=False``: each day restarts at ``soc0``, the
@@ -34,7 +36,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -46,12 +48,15 @@ from ..experiments.energy.config import HOURS, EnergyConfig
 from ..experiments.energy.runner import Experiment
 from .spaces import check_action, clean_context, context_space
 
-__all__ = ["ALL_DAYS", "BuildingEnergyEnv", "experiment"]
+__all__ = ["ACTIONS", "ALL_DAYS", "BuildingEnergyEnv", "EnergyAction", "experiment"]
 
 #: Experiment days when every day of the 1,096-day record after the 30 burn-in days is one (the
 #: last day is never one: the horizon reaches into the next day).
 ALL_DAYS = 1096 - 1 - 30
 _OPTIONS = frozenset({"episode", "start", "contexts"})
+EnergyAction = Literal["u_g", "u"]
+#: The action layouts: ``"u_g"`` = ``[u, g]`` (the runner's controllers' inputs), ``"u"`` = ``[u]``.
+ACTIONS: tuple[str, ...] = ("u_g", "u")
 
 
 @functools.lru_cache(maxsize=4)
@@ -74,6 +79,10 @@ class BuildingEnergyEnv(gym.Env[dict[str, Any], NDArray[np.float64]]):
         carry_soc: ``True``: the SoC carries over from one day to the next and the settlement ends
             the episode; ``False``: each day starts at ``soc0`` and ends with its own settlement
             (the runner's protocol: the rewards of a day sum to minus its ``DayResult.cost``).
+        action: ``"u_g"`` (default): ``[u, g]``, battery grid-charging and grid-serve, the inputs
+            the runner's MPC plans (so only this layout reproduces its costs); ``"u"``: ``[u]``,
+            the battery alone, ``g = 0`` (what the battery cannot give, the plant's deficit
+            recourse buys at the hour's price).
 
     ``reset(seed=None, options=None)``: a ``seed`` is the energy experiment's seed (loads,
     events, contexts: ``dataclasses.replace(config, seed=seed)``; a new seed builds its data
@@ -90,7 +99,13 @@ class BuildingEnergyEnv(gym.Env[dict[str, Any], NDArray[np.float64]]):
 
     metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012  (gymnasium's class attribute)
 
-    def __init__(self, config: EnergyConfig | None = None, days: int = 30, carry_soc: bool = True) -> None:
+    def __init__(
+        self,
+        config: EnergyConfig | None = None,
+        days: int = 30,
+        carry_soc: bool = True,
+        action: EnergyAction = "u_g",
+    ) -> None:
         cfg = EnergyConfig(days=ALL_DAYS) if config is None else config
         if not isinstance(cfg, EnergyConfig):
             raise InvalidArgumentError("config", f"expected an EnergyConfig, got {type(cfg).__name__}")
@@ -100,7 +115,10 @@ class BuildingEnergyEnv(gym.Env[dict[str, Any], NDArray[np.float64]]):
         self.config = cfg
         tariff = cfg.tariff.hourly()
         self._prices = np.tile(tariff, 3)[: HOURS + cfg.horizon]  # = controllers.day_prices(config)
-        self._box = spaces.Box(0.0, 1.0, shape=(2,), dtype=np.float64)
+        if action not in ACTIONS:
+            raise InvalidArgumentError("action", f"must be one of {list(ACTIONS)}, got {action!r}")
+        self.action: EnergyAction = action
+        self._box = spaces.Box(0.0, 1.0, shape=(2 if action == "u_g" else 1,), dtype=np.float64)
         self.action_space = self._box
         self.observation_space = spaces.Dict(
             {
@@ -209,7 +227,8 @@ class BuildingEnergyEnv(gym.Env[dict[str, Any], NDArray[np.float64]]):
         Raises:
             InvalidArgumentError: before :meth:`reset` or after the episode's last hour; an action
                 that is not real numbers.
-            ShapeError, NonFiniteError: an action not of shape ``(2,)``, or NaN/inf in it.
+            ShapeError, NonFiniteError: an action not of the space's shape (``(2,)``, or ``(1,)``
+                with ``action="u"``), or NaN/inf in it.
         """
         exp = self._exp
         if exp is None or self._d >= len(self._days):
@@ -217,7 +236,8 @@ class BuildingEnergyEnv(gym.Env[dict[str, Any], NDArray[np.float64]]):
         a, clipped = check_action(action, self._box)
         day, h, data = self._days[self._d], self._hour, exp.data
         pv, load = float(data.pv[day, h]), float(data.load[day, h])
-        x, flows = exp.plant.step(self._soc, float(a[0]), float(a[1]), pv, load, float(self._prices[h]))
+        g = float(a[1]) if self.action == "u_g" else 0.0  # "u": no grid-serve, the deficit recourse buys
+        x, flows = exp.plant.step(self._soc, float(a[0]), g, pv, load, float(self._prices[h]))
         reward = -flows.cost
         info: dict[str, Any] = {
             "w": np.array([(data.pv[day, h] - data.load[day, h]) / self.config.battery.capacity_kwh]),
