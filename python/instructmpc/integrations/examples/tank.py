@@ -1,53 +1,73 @@
 """The tank example: a do-mpc MPC whose inflow forecast comes from the operator's messages.
 
 Run ``python -m instructmpc.integrations.examples.tank --out results/do-mpc`` (``--quick`` for a
-short check). One do-mpc MPC (:mod:`.tank_plant`), five sources of its ``inflow`` forecast, the
+short check). One do-mpc MPC (:mod:`.tank_plant`), several sources of its ``inflow`` forecast, the
 same episodes (:mod:`.tank_events`) for each:
 
 - ``zero``: no forecast (the tvp is 0: what the MPC does without the text);
-- ``l2d``: the L2D's forecast mean ``Σ_s p(s | message) w^s`` (bundled SmolLM2-135M, the few-shot
-  examples and contextual calibration of :mod:`.tank_events`), through
+- ``l2d``: the direct L2D's forecast mean ``Σ_s p(s | message) w^s`` (bundled SmolLM2-135M, the
+  few-shot examples and contextual calibration of :mod:`.tank_events`), through
   :class:`~instructmpc.integrations.do_mpc.ForecastMPC`;
 - ``l2d_robust``: the same L2D, multi-stage MPC (``n_robust = 1``) whose branches follow its two
   most probable scenarios (:class:`~instructmpc.integrations.do_mpc.ScenarioBranches`, rule
   ``"top"``; do-mpc weighs them equally);
 - ``l2d_stochastic``: multi-stage with four branches shared out in proportion to the
   probabilities (rule ``"proportional"``, scenarios below ``p = 0.1`` left out);
+- ``l2d_channel``: the channel L2D (``scoring="channel"``, one sentence per scenario, the variant
+  chosen on the scenario history's messages: :mod:`.tank_readers`), certainty equivalence;
+- ``l2d_gated``: the forecast of the reader chosen on the history (``config.gate_reader``) scaled
+  by an :class:`~instructmpc.TrustGate` (loss ``"mse"``, adaptive step), driven through
+  ``im.InstructMPC(ForecastMPC(...), l2d, None, learning=False, gate=...)``; the gate's state is
+  carried across the episodes in their order (it starts at ``λ = gate_lam0`` in episode 0);
 - ``perfect_reader``: all probability on the message's true scenario (the best any reader can do
   with these scenarios);
 - ``oracle``: the true future inflow (what no forecast can beat).
 
-Outputs in ``--out``: ``summary.csv`` (per method: total cost, cost relative to ``zero``, levels,
-and the measured per-step costs of the bridge, the solver and the L2D), ``episodes.csv``,
-``reader.csv`` (the L2D's accuracy), ``run.json`` and ``tank.png``.
+Outputs in ``--out`` (:mod:`.tank_outputs`): ``summary.csv`` (per method: total cost, cost
+relative to ``zero``, levels, and the measured per-step costs of the bridge, the solver and the
+L2D), ``episodes.csv``, ``reader.csv`` / ``reader_channel.csv`` (the readers' accuracy),
+``gate.csv`` (λ per episode), ``run.json`` and ``tank.png``.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from ..._durable import atomic_write, atomic_write_text
 from ...errors import InvalidArgumentError, check_int, check_real
 from ...l2d.core import LanguageToDistribution
 from ...l2d.scenarios import ScenarioLibrary
 from ...loop.forecast import Forecast
+from ...loop.gate import TrustGate
+from ...loop.instructmpc import InstructMPC
 from ..do_mpc import ForecastMPC, ScenarioBranches, import_do_mpc
 from . import tank_events as ev
+from . import tank_readers as rd
+from .tank_outputs import summary_rows, write_outputs
 from .tank_plant import H_REF, Q_EQ, TankSimulator, closed_loop_cost, tank_model, tank_mpc
 
-__all__ = ["METHODS", "TankConfig", "TankResult", "main", "make_reader", "run"]
+__all__ = ["METHODS", "TankConfig", "TankResult", "main", "make_reader", "run", "summary_rows", "write_outputs"]
 
-METHODS: tuple[str, ...] = ("zero", "l2d", "l2d_robust", "l2d_stochastic", "perfect_reader", "oracle")
+METHODS: tuple[str, ...] = (
+    "zero",
+    "l2d",
+    "l2d_robust",
+    "l2d_stochastic",
+    "l2d_channel",
+    "l2d_gated",
+    "perfect_reader",
+    "oracle",
+)
+#: The reader each method reads the messages with ("" for none); ``l2d_gated``'s is the config's.
+_READER = {"l2d": "direct", "l2d_robust": "direct", "l2d_stochastic": "direct", "l2d_channel": "channel"}
+make_reader = rd.make_reader
 
 
 @dataclass(frozen=True)
@@ -66,6 +86,15 @@ class TankConfig:
             ``l2d_robust`` (see :func:`~instructmpc.integrations.do_mpc.select_branches`).
         stochastic_branches, stochastic_min_probability: the same for ``l2d_stochastic`` (rule
             ``"proportional"``).
+        channel_wording, channel_examples, channel_calibrated: the channel reader
+            (:func:`~.tank_readers.make_channel_reader`); the defaults are the variant chosen on
+            the history (``results/do-mpc/channel_selection.csv``, :data:`~.tank_readers.CHANNEL`).
+        gate_reader: ``"direct"`` or ``"channel"``: the reader ``l2d_gated`` gates (default: the
+            one with the smaller forecast error on the history).
+        gate_lam0: the gate's λ at the first step of episode 0.
+        timing_messages: messages of episode 0 read one per call on a cold cache to measure each
+            reader's online time per message; all messages are then read in batches (the same
+            probabilities, faster).
     """
 
     episodes: int = 4
@@ -78,17 +107,35 @@ class TankConfig:
     robust_min_probability: float = 0.0
     stochastic_branches: int = 4
     stochastic_min_probability: float = 0.1
+    channel_wording: str = rd.CHANNEL.wording
+    channel_examples: bool = rd.CHANNEL.examples
+    channel_calibrated: bool = rd.CHANNEL.calibrated
+    gate_reader: str = rd.CHANNEL.best_reader
+    gate_lam0: float = 1.0
+    timing_messages: int = 20
 
     def __post_init__(self) -> None:
-        for name in ("episodes", "T", "n_horizon", "robust_branches", "stochastic_branches"):
+        for name in ("episodes", "T", "n_horizon", "robust_branches", "stochastic_branches", "timing_messages"):
             check_int(name, getattr(self, name))
-        for name in ("robust_min_probability", "stochastic_min_probability"):
+        for name in ("robust_min_probability", "stochastic_min_probability", "gate_lam0"):
             check_real(name, getattr(self, name), minimum=0.0, maximum=1.0)
         check_int("seed", self.seed, minimum=0)
         ev.label("quiet", self.scenarios)
         unknown = [m for m in self.methods if m not in METHODS]
         if unknown or not self.methods:
             raise InvalidArgumentError("methods", f"expected a non-empty subset of {METHODS}, got {self.methods}")
+        if self.gate_reader not in ("direct", "channel"):
+            raise InvalidArgumentError("gate_reader", f"must be 'direct' or 'channel', got {self.gate_reader!r}")
+        if self.channel_wording not in rd.WORDINGS[self.scenarios]:
+            raise InvalidArgumentError(
+                "channel_wording",
+                f"expected one of {sorted(rd.WORDINGS[self.scenarios])}, got {self.channel_wording!r}",
+            )
+
+    def readers(self) -> tuple[str, ...]:
+        """The readers the methods need, in the order ``("direct", "channel")``."""
+        used = {_READER.get(m, self.gate_reader if m == "l2d_gated" else "") for m in self.methods}
+        return tuple(r for r in ("direct", "channel") if r in used)
 
 
 #: A short configuration for tests and ``--quick``: one episode of 30 minutes (two or three events).
@@ -105,8 +152,14 @@ class TankResult:
             :func:`~instructmpc.integrations.examples.tank_plant.closed_loop_cost`).
         levels, flows: ``{method: (episodes, T)}`` level after each step (m), pump flow (m³/min).
         timings: ``{method: {"bridge": s, "solve": s}}`` mean seconds per step.
-        l2d_seconds: mean seconds of the L2D per message (one message per call, as online).
-        probabilities: ``(episodes, T, S)`` the L2D's probabilities.
+        l2d_seconds: ``{reader: s}`` mean seconds of the reader per message (one message per
+            call on a cold cache, as online; ``timing_messages`` of them).
+        probabilities: ``{reader: (episodes, T, S)}`` each reader's probabilities.
+        lambdas: ``{"l2d_gated": (episodes, T)}`` the gate's λ at each step (what the step was
+            gated with).
+        gate_updates: the gate's gradient steps applied by the end of each episode.
+        gate: the gate's settings and end state (for ``run.json``).
+        readers: each reader's prompt settings (for ``run.json``).
         episodes: the episodes.
         library: the scenarios.
         model: the language model's identifier.
@@ -117,25 +170,37 @@ class TankResult:
     levels: dict[str, NDArray[np.float64]] = field(default_factory=dict)
     flows: dict[str, NDArray[np.float64]] = field(default_factory=dict)
     timings: dict[str, dict[str, float]] = field(default_factory=dict)
-    l2d_seconds: float = float("nan")
-    probabilities: NDArray[np.float64] = field(default_factory=lambda: np.zeros((0, 0, 0)))
+    l2d_seconds: dict[str, float] = field(default_factory=dict)
+    probabilities: dict[str, NDArray[np.float64]] = field(default_factory=dict)
+    lambdas: dict[str, NDArray[np.float64]] = field(default_factory=dict)
+    gate_updates: list[int] = field(default_factory=list)
+    gate: dict[str, Any] = field(default_factory=dict)
+    readers: dict[str, dict[str, Any]] = field(default_factory=dict)
     episodes: list[ev.TankEpisode] = field(default_factory=list)
     library: ScenarioLibrary | None = None
     model: str = ""
 
-    def accuracy(self) -> float:
-        """Fraction of messages whose most probable scenario is the true one."""
+    def reader_of(self, method: str) -> str:
+        """The reader ``method`` reads the messages with (``""``: none)."""
+        return self.config.gate_reader if method == "l2d_gated" else _READER.get(method, "")
+
+    def accuracy(self, reader: str = "direct") -> float:
+        """Fraction of messages whose most probable scenario (for ``reader``) is the true one."""
         assert self.library is not None
         truth = [self.library.index(ev.label(ph, self.config.scenarios)) for e in self.episodes for ph in e.phases]
-        return float(np.mean(self.probabilities.reshape(-1, len(self.library)).argmax(axis=1) == np.array(truth)))
+        P = self.probabilities[reader].reshape(-1, len(self.library))
+        return float(np.mean(P.argmax(axis=1) == np.array(truth)))
 
 
-def make_reader(library: ScenarioLibrary, scenarios: str, model: Any = None) -> LanguageToDistribution:
-    """The L2D of the example: the task line, one few-shot example per phase, and contextual
-    calibration on content-free messages (removes the model's bias toward some names)."""
-    return LanguageToDistribution(
-        library, ev.TASKS[scenarios], model, examples=ev.EXAMPLES[scenarios], calibration=ev.CALIBRATION
-    )
+def _setup(mpc: Any) -> None:
+    """``mpc.setup()`` and the initial state: the tank at its setpoint, the pump at its steady flow."""
+    with warnings.catch_warnings():
+        # do-mpc 5.1's setup calls numpy on CasADi values, which CasADi 3.8 warns about once
+        warnings.filterwarnings("ignore", message=r"\s*casadi: a numpy function", category=FutureWarning)
+        mpc.setup()
+    mpc.x0 = np.array([[H_REF]])
+    mpc.u0 = np.array([[Q_EQ]])  # the pump was running at its steady flow: no move penalised at t = 0
+    mpc.set_initial_guess()
 
 
 def _controller(method: str, cfg: TankConfig) -> ForecastMPC:
@@ -154,14 +219,24 @@ def _controller(method: str, cfg: TankConfig) -> ForecastMPC:
     else:
         mpc = tank_mpc(tank_model(), n_horizon=cfg.n_horizon)
         ctrl = ForecastMPC(mpc, {"inflow": 0})
-    with warnings.catch_warnings():
-        # do-mpc 5.1's setup calls numpy on CasADi values, which CasADi 3.8 warns about once
-        warnings.filterwarnings("ignore", message=r"\s*casadi: a numpy function", category=FutureWarning)
-        mpc.setup()
-    mpc.x0 = np.array([[H_REF]])
-    mpc.u0 = np.array([[Q_EQ]])  # the pump was running at its steady flow: no move penalised at t = 0
-    mpc.set_initial_guess()
+    _setup(mpc)
     return ctrl
+
+
+class _EpisodeMPC:
+    """The gated loop's controller: a fresh :class:`ForecastMPC` per episode (as the other rows
+    get), behind the one controller the :class:`~instructmpc.InstructMPC` loop holds."""
+
+    def __init__(self, cfg: TankConfig) -> None:
+        self.cfg = cfg
+        self.horizon = cfg.n_horizon
+        self.current = _controller("l2d", cfg)
+
+    def new_episode(self) -> None:
+        self.current = _controller("l2d", self.cfg)
+
+    def act(self, x: NDArray[np.float64], forecast: Forecast) -> NDArray[np.float64]:
+        return self.current.act(x, forecast)
 
 
 def _forecasts(
@@ -180,14 +255,105 @@ def _forecasts(
     return [Forecast(lib.names, p[t], W, np.einsum("s,skn->kn", p[t], W), t, ep.texts[t]) for t in range(T)]
 
 
+def _make_readers(cfg: TankConfig, lib: ScenarioLibrary, model: Any) -> dict[str, LanguageToDistribution]:
+    """The readers ``cfg``'s methods need, on one model (``model``: as :func:`run`'s)."""
+    if isinstance(model, LanguageToDistribution):
+        direct = model
+        if direct.names != lib.names:
+            raise InvalidArgumentError("model", f"the L2D's scenarios {direct.names} are not {lib.names}")
+    else:
+        direct = rd.make_reader(lib, cfg.scenarios, model)
+    out = {"direct": direct}
+    if "channel" in cfg.readers():
+        out["channel"] = rd.make_channel_reader(
+            lib,
+            cfg.scenarios,
+            direct.backend,
+            wording=cfg.channel_wording,
+            examples=cfg.channel_examples,
+            calibrated=cfg.channel_calibrated,
+        )
+    return {r: out[r] for r in cfg.readers()}
+
+
+def _read(res: TankResult, readers: dict[str, LanguageToDistribution], say: Any) -> None:
+    """Every reader's probabilities of every message, and its online time per message."""
+    cfg = res.config
+    texts = [t for ep in res.episodes for t in ep.texts]
+    for name, reader in readers.items():
+        cold = reader.with_backend(reader.backend)  # empty caches: the timed messages are read afresh
+        spent = []
+        for text in texts[: cfg.timing_messages]:  # one message per call, as the loop does online
+            start = time.perf_counter()
+            cold.probabilities([text])
+            spent.append(time.perf_counter() - start)
+        res.l2d_seconds[name] = float(np.mean(spent))
+        P = reader.probabilities(texts)  # batched; the reader's cache keeps them for the gated loop
+        res.probabilities[name] = P.reshape(cfg.episodes, cfg.T, -1)
+        res.readers[name] = {
+            "scoring": reader.scoring,
+            "task": reader.task,
+            "examples": [list(e) for e in reader.examples],
+            "calibration": list(reader.calibration),
+            "descriptions": dict(reader.descriptions),
+        }
+        say(
+            f"{name} reader: {res.accuracy(name):.0%} of the messages read right, "
+            f"{1000 * res.l2d_seconds[name]:.0f} ms per message"
+        )
+
+
+def _run_gated(res: TankResult, reader: LanguageToDistribution) -> dict[str, list[Any]]:
+    """``l2d_gated``: one InstructMPC loop with a TrustGate over the episodes in order."""
+    cfg = res.config
+    gate = TrustGate(lam0=cfg.gate_lam0, step="adaptive", loss="mse")
+    ctrl = _EpisodeMPC(cfg)
+    loop = InstructMPC(ctrl, reader, None, learning=False, gate=gate)
+    out: dict[str, list[Any]] = {"levels": [], "flows": [], "costs": [], "bridge": [], "solve": [], "lambdas": []}
+    for e, ep in enumerate(res.episodes):
+        if e:
+            ctrl.new_episode()
+        plant = TankSimulator(H_REF)
+        h, hs, qs, lams = H_REF, [], [], []
+        for t, text in enumerate(ep.texts):
+            lams.append(float(gate.lam[0]))  # the λ this step is gated with
+            q = float(loop.act(np.array([h]), text)[0])
+            h = plant.step(q, ep.inflow[t])
+            loop.observe(np.array([ep.inflow[t]]))
+            hs.append(h)
+            qs.append(q)
+        loop.end_episode()
+        out["levels"].append(hs)
+        out["flows"].append(qs)
+        out["lambdas"].append(lams)
+        out["costs"].append(closed_loop_cost(np.array(hs), np.array(qs)))
+        out["bridge"] += ctrl.current.timings["bridge"]
+        out["solve"] += ctrl.current.timings["solve"]
+        res.gate_updates.append(int(gate.stats["updates"]))
+    res.lambdas["l2d_gated"] = np.array(out["lambdas"])
+    res.gate = {
+        "reader": cfg.gate_reader,
+        "lam0": cfg.gate_lam0,
+        "loss": gate.loss,
+        "step": gate.step,
+        "k": gate.k,
+        "g0_used": gate.g0_used,
+        "lambda_end": float(gate.lam[0]),
+        "updates": int(gate.stats["updates"]),
+        "projections": int(gate.stats["projections"]),
+        "warm_up": "none: the gate starts at lam0 in episode 0; its state is carried across the episodes in order",
+    }
+    return out
+
+
 def run(config: TankConfig = TankConfig(), *, model: Any = None, log: Any = print) -> TankResult:
     """Run every method of ``config`` on the same episodes.
 
     Args:
         config: the settings.
-        model: the L2D's model (``None``: the bundled SmolLM2-135M-Instruct), or an
+        model: the L2D's model (``None``: the bundled SmolLM2-135M-Instruct), or the direct
             :class:`~instructmpc.l2d.LanguageToDistribution` to reuse (its scenarios must be
-            ``config``'s).
+            ``config``'s); the channel reader is built on its model.
         log: progress printer (``None`` for silence).
     """
     import_do_mpc()  # the clear error first, before the language model is loaded
@@ -196,167 +362,42 @@ def run(config: TankConfig = TankConfig(), *, model: Any = None, log: Any = prin
     lib = ev.scenario_library(cfg.n_horizon, cfg.scenarios)
     res = TankResult(cfg, library=lib)
     res.episodes = [ev.episode(np.random.default_rng([cfg.seed, e]), cfg.T) for e in range(cfg.episodes)]
-    S = len(lib)
-    res.probabilities = np.zeros((cfg.episodes, cfg.T, S))
-    if any(m.startswith("l2d") for m in cfg.methods):
-        if isinstance(model, LanguageToDistribution):
-            reader = model
-            if reader.names != lib.names:
-                raise InvalidArgumentError("model", f"the L2D's scenarios {reader.names} are not {lib.names}")
-        else:
-            reader = make_reader(lib, cfg.scenarios, model)
-        res.model = str(getattr(reader.backend, "identifier", type(reader.backend).__name__))
-        spent = []
-        for e, ep in enumerate(res.episodes):
-            for t, text in enumerate(ep.texts):  # one message per call, as the loop does online
-                start = time.perf_counter()
-                res.probabilities[e, t] = reader.probabilities([text])[0]
-                spent.append(time.perf_counter() - start)
-        res.l2d_seconds = float(np.mean(spent))
-        say(f"L2D: {res.accuracy():.0%} of the messages read right, {1000 * res.l2d_seconds:.0f} ms per message")
+    readers: dict[str, LanguageToDistribution] = {}
+    if cfg.readers():
+        readers = _make_readers(cfg, lib, model)
+        first = next(iter(readers.values()))
+        res.model = str(getattr(first.backend, "identifier", type(first.backend).__name__))
+        _read(res, readers, say)
     for method in cfg.methods:
-        costs, levels, flows, bridge, solve = [], [], [], [], []
-        for e, ep in enumerate(res.episodes):
-            ctrl = _controller(method, cfg)
-            plant = TankSimulator(H_REF)
-            h, hs, qs = H_REF, [], []
-            for t, fc in enumerate(_forecasts(method, ep, res.probabilities[e], lib, cfg)):
-                q = float(ctrl.act(np.array([h]), fc)[0])
-                h = plant.step(q, ep.inflow[t])
-                hs.append(h)
-                qs.append(q)
-            levels.append(hs)
-            flows.append(qs)
-            costs.append(closed_loop_cost(np.array(hs), np.array(qs)))
-            bridge += ctrl.timings["bridge"]
-            solve += ctrl.timings["solve"]
+        if method == "l2d_gated":
+            got = _run_gated(res, readers[cfg.gate_reader])
+            costs, levels, flows, bridge, solve = (got[k] for k in ("costs", "levels", "flows", "bridge", "solve"))
+        else:
+            costs, levels, flows, bridge, solve = [], [], [], [], []
+            reader = res.reader_of(method)
+            for e, ep in enumerate(res.episodes):
+                ctrl = _controller(method, cfg)
+                plant = TankSimulator(H_REF)
+                h, hs, qs = H_REF, [], []
+                p = res.probabilities[reader][e] if reader else np.zeros((cfg.T, len(lib)))
+                for t, fc in enumerate(_forecasts(method, ep, p, lib, cfg)):
+                    q = float(ctrl.act(np.array([h]), fc)[0])
+                    h = plant.step(q, ep.inflow[t])
+                    hs.append(h)
+                    qs.append(q)
+                levels.append(hs)
+                flows.append(qs)
+                costs.append(closed_loop_cost(np.array(hs), np.array(qs)))
+                bridge += ctrl.timings["bridge"]
+                solve += ctrl.timings["solve"]
         res.costs[method] = np.array(costs)
         res.levels[method] = np.array(levels)
         res.flows[method] = np.array(flows)
         res.timings[method] = {"bridge": float(np.mean(bridge)), "solve": float(np.mean(solve))}
         say(f"{method}: cost {np.sum(costs):.3f} (bridge {1e3 * np.mean(bridge):.3f} ms/step)")
+    if res.gate:
+        say(f"gate: λ ended at {res.gate['lambda_end']:.3f} after {res.gate['updates']} updates")
     return res
-
-
-# -- outputs ---------------------------------------------------------------------------------------
-def _csv(rows: Sequence[Sequence[Any]]) -> str:
-    fmt = [[f"{v:.6g}" if isinstance(v, float) else str(v) for v in r] for r in rows]
-    return "\n".join(",".join(r) for r in fmt) + "\n"
-
-
-def summary_rows(res: TankResult) -> list[list[Any]]:
-    """The rows of ``summary.csv`` (header first)."""
-    zero = float(res.costs["zero"].sum()) if "zero" in res.costs else float("nan")
-    rows: list[list[Any]] = [
-        [
-            "method",
-            "episodes",
-            "steps",
-            "cost",
-            "cost_vs_zero",
-            "max_level_m",
-            "min_level_m",
-            "bridge_ms_per_step",
-            "solve_ms_per_step",
-            "l2d_ms_per_step",
-        ]
-    ]
-    for m in res.config.methods:
-        c = float(res.costs[m].sum())
-        rows.append(
-            [
-                m,
-                res.config.episodes,
-                res.config.episodes * res.config.T,
-                c,
-                c / zero,
-                float(res.levels[m].max()),
-                float(res.levels[m].min()),
-                1e3 * res.timings[m]["bridge"],
-                1e3 * res.timings[m]["solve"],
-                1e3 * res.l2d_seconds if m.startswith("l2d") else 0.0,
-            ]
-        )
-    return rows
-
-
-def write_outputs(res: TankResult, out: str | Path, *, plot: bool = True) -> Path:
-    """``summary.csv``, ``episodes.csv``, ``reader.csv``, ``run.json`` (and ``tank.png``) in ``out``."""
-    import casadi
-
-    do_mpc = import_do_mpc()
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "summary.csv", _csv(summary_rows(res)))
-    eps: list[list[Any]] = [["episode", *res.config.methods]]
-    eps += [[e, *(float(res.costs[m][e]) for m in res.config.methods)] for e in range(res.config.episodes)]
-    atomic_write_text(out / "episodes.csv", _csv(eps))
-    if res.model and res.library is not None:
-        names = res.library.names
-        P = res.probabilities.reshape(-1, len(names))
-        truth = [ev.label(ph, res.config.scenarios) for e in res.episodes for ph in e.phases]
-        reader: list[list[Any]] = [["true_scenario", "messages", "read_right", "mean_p_true"]]
-        for i, n in enumerate(names):
-            rows = [j for j, x in enumerate(truth) if x == n]
-            if rows:
-                reader.append([n, len(rows), float(np.mean(P[rows].argmax(1) == i)), float(P[rows, i].mean())])
-        reader.append(
-            ["all", len(truth), res.accuracy(), float(np.mean([P[j, names.index(x)] for j, x in enumerate(truth)]))]
-        )
-        atomic_write_text(out / "reader.csv", _csv(reader))
-    info = {
-        "config": asdict(res.config),
-        "model": res.model,
-        "reader": {
-            "task": ev.TASKS[res.config.scenarios],
-            "examples": ev.EXAMPLES[res.config.scenarios],
-            "calibration": ev.CALIBRATION,
-        },
-        "scenarios": {n: res.library[n][:, 0].round(4).tolist() for n in res.library.names} if res.library else {},
-        "versions": {"do_mpc": do_mpc.__version__, "casadi": str(getattr(casadi, "__version__", "?"))},
-        "command": "python -m instructmpc.integrations.examples.tank",
-    }
-    atomic_write_text(out / "run.json", json.dumps(info, indent=2) + "\n")
-    if plot:
-        _plot(res, out / "tank.png")
-    return out
-
-
-def _plot(res: TankResult, path: Path) -> None:
-    """Episode 0: inflow and the L2D's one-step forecast, the level and the pump flow per method."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    ep = res.episodes[0]
-    t = np.arange(1, ep.T + 1)
-    fig, ax = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
-    ax[0].step(t, ep.inflow, where="pre", color="k", label="true inflow")
-    if res.library is not None and res.model:
-        mean = res.probabilities[0] @ res.library.trajectories[:, :, 0]  # (T, k)
-        ax[0].step(t, mean[:, 0], where="pre", color="C1", label="L2D forecast (this minute)")
-        ax[0].step(t + 2, mean[:, 2], where="pre", color="C1", ls=":", label="L2D forecast (2 minutes ahead)")
-    ax[0].set_ylabel("inflow d (m³/min)")
-    ax[0].legend(fontsize=8, loc="upper right")
-    for m in res.config.methods:
-        ls = "--" if m in ("oracle", "perfect_reader") else "-"
-        c = float(res.costs[m][0])
-        ax[1].plot(t, res.levels[m][0], ls=ls, label=f"{m} (cost {c:.2f})")
-        ax[2].step(t, res.flows[m][0], where="pre", ls=ls, label=m)
-    ax[1].axhline(H_REF, color="grey", lw=0.5)
-    ax[1].set_ylabel("level h (m)")
-    ax[1].legend(fontsize=8, loc="upper right")
-    ax[2].set_ylabel("pump q (m³/min)")
-    ax[2].set_xlabel("minute")
-    fig.suptitle("do-mpc tank MPC: inflow forecast from the operator's messages (episode 0)")
-    fig.tight_layout()
-
-    def write(f: Any) -> None:
-        fig.savefig(f, format="png", dpi=110)
-
-    atomic_write(path, write)
-    plt.close(fig)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
