@@ -370,6 +370,123 @@ def test_the_docs_quote_the_committed_results() -> None:
     assert all(float(r[l2d]) < float(r[zero]) for r in episodes[1:])  # "every episode"
 
 
+# -- the readers' selection and the gate, without the language model ----------------------------
+class KeywordBackend:
+    """A stand-in language model for the direct reader: score 2 for the kind of event the
+    message's words name, 0 for the others (so ``p ≈ 0.79`` on it), and one kind wrong on
+    purpose (the tanker truck reads as a surge), so that the forecast is imperfect."""
+
+    version = 0
+    identifier = "keywords"
+    WORDS = (("quiet", "routine", "normal", "usual"), ("storm", "upstream", "dam", "tanker"), ("fire", "irrigation"))
+
+    def score(self, prefix: str, suffixes: Any, candidates: Any) -> np.ndarray:
+        out = np.zeros((len(suffixes), len(candidates)))
+        for i, text in enumerate(suffixes):
+            for j, words in enumerate(self.WORDS):
+                out[i, j] = 2.0 * any(w in text.lower() for w in words)
+        return out
+
+
+def replay_gate(means: list[np.ndarray], inflows: list[np.ndarray], k: int, lam0: float) -> tuple[np.ndarray, float]:
+    """λ at every step by docs/gate.md's rule, written out: the step s forecast ``λ_s m_s``
+    (``m_s (k,)`` the un-gated mean); at global step τ the window of s = τ − k + 1 (cut at its
+    episode's end) is revealed, ``g = 2 Σ_j (λ_s m_{s,j} − w_{s+j}) m_{s,j}``, and
+    ``λ ← clip(λ − g / √((2k − 1)(g0² + Σ g²)), 0, 1)``, with g0 the first window's gradient bound
+    ``max(|g(0)|, |g(1)|)``. The state runs on across the episodes, in order. Returns the λ of
+    every step and the last λ (after the last update)."""
+    w = np.concatenate(inflows)
+    ends = np.cumsum([len(d) for d in inflows])
+    end_of = np.repeat(ends, [len(d) for d in inflows])  # the global step each step's episode ends at
+    m = np.concatenate(means)  # (total, k)
+    lam, acc, g0, out = lam0, 0.0, None, []
+    used: list[float] = []
+    for tau in range(len(w)):
+        out.append(lam)
+        used.append(lam)
+        s = tau - k + 1
+        if s < 0:
+            continue
+        stop = min(s + k, tau + 1, int(end_of[s]))
+        win, ms = w[s:stop], m[s, : stop - s]
+        g = 2.0 * float(np.dot(used[s] * ms - win, ms))
+        if g0 is None:
+            bound = max(abs(2.0 * float(np.dot(-win, ms))), abs(2.0 * float(np.dot(ms - win, ms))))
+            g0 = bound if bound > 0 else None
+        acc += g * g
+        if g0 is None and g != 0.0:
+            g0 = abs(g)
+        eta = 0.0 if g0 is None else 1.0 / np.sqrt((2 * k - 1) * (g0 * g0 + acc))
+        lam = min(1.0, max(0.0, lam - eta * g))
+    return np.array(out), lam
+
+
+def _check_gate(res: Any) -> np.ndarray:
+    """The gated row's λ against :func:`replay_gate` on the same probabilities and inflows."""
+    lib, cfg = res.library, res.config
+    P = res.probabilities[cfg.gate_reader]
+    means = [np.einsum("ts,sk->tk", P[e], lib.trajectories[:, :, 0]) for e in range(cfg.episodes)]
+    want, last = replay_gate(means, [ep.inflow for ep in res.episodes], cfg.n_horizon, cfg.gate_lam0)
+    got = res.lambdas["l2d_gated"].ravel()
+    assert np.all((got >= 0.0) & (got <= 1.0))
+    np.testing.assert_allclose(got, want, atol=1e-9)
+    assert res.gate["lambda_end"] == pytest.approx(last, abs=1e-9)
+    assert got[0] == cfg.gate_lam0 and np.ptp(got) > 0.01  # it starts at λ0 and learns
+    return got
+
+
+def test_the_gated_row_follows_the_documented_gate_across_episodes(dm: Any) -> None:
+    from instructmpc.integrations.examples import tank, tank_events
+
+    lib = tank_events.scenario_library(10, "kinds")
+    l2d = im.LanguageToDistribution(lib, tank_events.TASKS["kinds"], KeywordBackend())
+    cfg = tank.TankConfig(
+        episodes=2, T=30, methods=("zero", "l2d", "l2d_gated"), gate_reader="direct", timing_messages=2
+    )
+    res = tank.run(cfg, model=l2d, log=None)
+    lam = _check_gate(res)
+    assert lam[30] != cfg.gate_lam0  # episode 1 starts where episode 0 left the gate, not at λ0
+    assert res.gate["updates"] == 2 * 30 - 9  # every step's window but the last 9, still open at the end
+    # with λ = 1 the gated forecast is the un-gated one: the first steps (before any update) act alike
+    np.testing.assert_allclose(res.flows["l2d_gated"][0, :9], res.flows["l2d"][0, :9], atol=1e-6)
+    assert res.probabilities["direct"].shape == (2, 30, 3) and not res.model.startswith("bundled")
+
+
+def test_the_channel_settings_are_the_committed_selection() -> None:
+    """The example's channel reader and gated reader are the history selection's choice: the
+    channel variant with the smallest forecast error in channel_selection.csv (the first on a
+    tie), gated if it beats the direct reader there."""
+    from instructmpc.integrations.examples import tank, tank_readers
+
+    lines = [r.split(",") for r in (ROOT / "results" / "do-mpc" / "channel_selection.csv").read_text().splitlines()]
+    rows = [dict(zip(lines[0], r, strict=True)) for r in lines[1:]]
+    channel = [r for r in rows if r["reader"] == "channel"]
+    best = min(channel, key=lambda r: float(r["forecast_error"]))
+    direct = next(r for r in rows if r["reader"] == "direct")
+    c = tank_readers.CHANNEL
+    assert (best["wording"], best["examples"], best["calibrated"]) == (c.wording, str(c.examples), str(c.calibrated))
+    assert c.best_reader == ("channel" if float(best["forecast_error"]) < float(direct["forecast_error"]) else "direct")
+    cfg = tank.TankConfig()
+    assert (cfg.channel_wording, cfg.channel_examples, cfg.channel_calibrated, cfg.gate_reader) == (
+        c.wording, c.examples, c.calibrated, c.best_reader,
+    )  # fmt: skip
+
+
+def test_the_selection_reads_the_scenario_history() -> None:
+    """``history_episodes`` are the episodes the scenarios were estimated from: their windows give
+    the library's trajectories (not the evaluation episodes: those are drawn from other seeds)."""
+    from instructmpc.integrations.examples import tank_events, tank_readers
+    from instructmpc.l2d.scenarios import ScenarioLibrary
+
+    eps = tank_readers.history_episodes(200)
+    wins = np.concatenate([tank_events.windows(e.inflow, 10)[: e.T - 9] for e in eps])
+    labels = [tank_events.label(ph, "kinds") for e in eps for ph in e.phases[: e.T - 9]]
+    mine = ScenarioLibrary.from_windows(wins, labels, tank_events.KINDS)
+    np.testing.assert_allclose(mine.trajectories, tank_events.scenario_library(10).trajectories, atol=1e-12)
+    other = ScenarioLibrary.from_windows(wins[: len(wins) // 2], labels[: len(wins) // 2], tank_events.KINDS)
+    assert np.abs(other.trajectories - mine.trajectories).max() > 1e-3  # the comparison can fail
+
+
 # -- the example, with the bundled model ---------------------------------------------------------
 @pytest.fixture(scope="module")
 def reader(dm: Any) -> Any:
@@ -379,11 +496,17 @@ def reader(dm: Any) -> Any:
     return tank.make_reader(tank_events.scenario_library(tank.QUICK.n_horizon, "kinds"), "kinds")
 
 
+QUICK_METHODS = ("zero", "l2d", "l2d_channel", "l2d_gated", "oracle")
+
+
 @pytest.fixture(scope="module")
 def quick(reader: Any) -> Any:
+    """The quick configuration with the channel reader and the gate (one episode of 30 minutes)."""
+    import dataclasses
+
     from instructmpc.integrations.examples import tank
 
-    return tank.run(tank.QUICK, model=reader, log=None)
+    return tank.run(dataclasses.replace(tank.QUICK, methods=QUICK_METHODS, timing_messages=3), model=reader, log=None)
 
 
 @pytest.mark.model
@@ -395,6 +518,25 @@ def test_quick_example_the_l2d_forecast_beats_no_forecast(quick: Any) -> None:
 
 
 @pytest.mark.model
+def test_quick_example_the_channel_reader_and_the_gate(quick: Any) -> None:
+    from instructmpc.integrations.examples import tank_events, tank_readers
+
+    chosen = tank_readers.CHANNEL
+    channel = quick.readers["channel"]
+    assert channel["scoring"] == "channel" and channel["descriptions"] == tank_readers.WORDINGS["kinds"][chosen.wording]
+    assert channel["calibration"] == (list(tank_events.CALIBRATION) if chosen.calibrated else [])
+    assert (channel["examples"] != []) == chosen.examples
+    cost = {m: float(quick.costs[m].sum()) for m in QUICK_METHODS}
+    assert cost["oracle"] < cost["l2d_channel"] < cost["zero"], cost
+    assert quick.accuracy("channel") >= 0.7
+    lam = _check_gate(quick)  # the gate's λ is the documented rule's, in [0, 1]
+    # the gated forecast is λ times the gated reader's: never worse than ignoring the text here
+    assert cost["l2d_gated"] < cost["zero"], cost
+    assert lam.min() < 1.0  # the gate did scale the forecast down at some step
+    assert quick.reader_of("l2d_gated") == chosen.best_reader
+
+
+@pytest.mark.model
 def test_quick_example_writes_its_outputs(quick: Any, tmp_path: Any) -> None:
     from instructmpc.integrations.examples import tank
 
@@ -403,11 +545,20 @@ def test_quick_example_writes_its_outputs(quick: Any, tmp_path: Any) -> None:
     head = rows[0].split(",")
     assert head[:4] == ["method", "episodes", "steps", "cost"] and "bridge_ms_per_step" in head
     table = {r.split(",")[0]: dict(zip(head, r.split(","), strict=True)) for r in rows[1:]}
-    assert set(table) == {"zero", "l2d", "oracle"}
+    assert set(table) == set(QUICK_METHODS)
     assert float(table["l2d"]["cost"]) == pytest.approx(float(quick.costs["l2d"].sum()), rel=1e-5)
     assert float(table["zero"]["cost_vs_zero"]) == 1.0
     assert float(table["l2d"]["bridge_ms_per_step"]) > 0 and float(table["l2d"]["l2d_ms_per_step"]) > 0
-    assert (out / "reader.csv").read_text().splitlines()[-1].startswith("all,30,")
+    gated = quick.reader_of("l2d_gated")
+    assert (
+        table["l2d_gated"]["l2d_ms_per_step"] == table["l2d" if gated == "direct" else "l2d_channel"]["l2d_ms_per_step"]
+    )
+    assert float(table["oracle"]["l2d_ms_per_step"]) == 0.0
+    for name in ("reader.csv", "reader_channel.csv"):
+        assert (out / name).read_text().splitlines()[-1].startswith("all,30,")
+    gate = [r.split(",") for r in (out / "gate.csv").read_text().splitlines()]
+    assert gate[0][:3] == ["episode", "lambda_first", "lambda_last"] and len(gate) == 2
+    assert float(gate[1][1]) == 1.0 and int(gate[1][-1]) == 30 - 9  # 30 steps, the first 9 windows still open
 
 
 @pytest.mark.model
