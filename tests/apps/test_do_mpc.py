@@ -421,16 +421,16 @@ def replay_gate(means: list[np.ndarray], inflows: list[np.ndarray], k: int, lam0
     return np.array(out), lam
 
 
-def _check_gate(res: Any) -> np.ndarray:
-    """The gated row's λ against :func:`replay_gate` on the same probabilities and inflows."""
+def _check_gate(res: Any, method: str = "l2d_gated") -> np.ndarray:
+    """A gated row's λ against :func:`replay_gate` on the same probabilities and inflows."""
     lib, cfg = res.library, res.config
-    P = res.probabilities[cfg.gate_reader]
+    P = res.probabilities[res.reader_of(method)]
     means = [np.einsum("ts,sk->tk", P[e], lib.trajectories[:, :, 0]) for e in range(cfg.episodes)]
     want, last = replay_gate(means, [ep.inflow for ep in res.episodes], cfg.n_horizon, cfg.gate_lam0)
-    got = res.lambdas["l2d_gated"].ravel()
+    got = res.lambdas[method].ravel()
     assert np.all((got >= 0.0) & (got <= 1.0))
     np.testing.assert_allclose(got, want, atol=1e-9)
-    assert res.gate["lambda_end"] == pytest.approx(last, abs=1e-9)
+    assert res.gate[method]["lambda_end"] == pytest.approx(last, abs=1e-9)
     assert got[0] == cfg.gate_lam0 and np.ptp(got) > 0.01  # it starts at λ0 and learns
     return got
 
@@ -446,7 +446,7 @@ def test_the_gated_row_follows_the_documented_gate_across_episodes(dm: Any) -> N
     res = tank.run(cfg, model=l2d, log=None)
     lam = _check_gate(res)
     assert lam[30] != cfg.gate_lam0  # episode 1 starts where episode 0 left the gate, not at λ0
-    assert res.gate["updates"] == 2 * 30 - 9  # every step's window but the last 9, still open at the end
+    assert res.gate["l2d_gated"]["updates"] == 2 * 30 - 9  # every step's window but the last 9, still open at the end
     # with λ = 1 the gated forecast is the un-gated one: the first steps (before any update) act alike
     np.testing.assert_allclose(res.flows["l2d_gated"][0, :9], res.flows["l2d"][0, :9], atol=1e-6)
     assert res.probabilities["direct"].shape == (2, 30, 3) and not res.model.startswith("bundled")
@@ -496,7 +496,7 @@ def reader(dm: Any) -> Any:
     return tank.make_reader(tank_events.scenario_library(tank.QUICK.n_horizon, "kinds"), "kinds")
 
 
-QUICK_METHODS = ("zero", "l2d", "l2d_channel", "l2d_gated", "oracle")
+QUICK_METHODS = ("zero", "l2d", "l2d_channel", "l2d_gated", "l2d_direct_gated", "oracle")
 
 
 @pytest.fixture(scope="module")
@@ -530,6 +530,7 @@ def test_quick_example_the_channel_reader_and_the_gate(quick: Any) -> None:
     assert cost["oracle"] < cost["l2d_channel"] < cost["zero"], cost
     assert quick.accuracy("channel") >= 0.7
     lam = _check_gate(quick)  # the gate's λ is the documented rule's, in [0, 1]
+    _check_gate(quick, "l2d_direct_gated")
     # the gated forecast is λ times the gated reader's: never worse than ignoring the text here
     assert cost["l2d_gated"] < cost["zero"], cost
     assert lam.min() < 1.0  # the gate did scale the forecast down at some step
@@ -557,8 +558,10 @@ def test_quick_example_writes_its_outputs(quick: Any, tmp_path: Any) -> None:
     for name in ("reader.csv", "reader_channel.csv"):
         assert (out / name).read_text().splitlines()[-1].startswith("all,30,")
     gate = [r.split(",") for r in (out / "gate.csv").read_text().splitlines()]
-    assert gate[0][:3] == ["episode", "lambda_first", "lambda_last"] and len(gate) == 2
-    assert float(gate[1][1]) == 1.0 and int(gate[1][-1]) == 30 - 9  # 30 steps, the first 9 windows still open
+    assert gate[0][:4] == ["method", "episode", "lambda_first", "lambda_last"] and len(gate) == 3
+    assert [r[0] for r in gate[1:]] == ["l2d_gated", "l2d_direct_gated"]
+    for r in gate[1:]:  # one episode of 30 steps: the last 9 windows are still open
+        assert float(r[2]) == 1.0 and int(r[-1]) == 30 - 9 and 0.0 <= float(r[5]) <= float(r[4]) <= 1.0
 
 
 @pytest.mark.model
@@ -579,6 +582,6 @@ def test_forecast_mpc_runs_in_the_instructmpc_loop(dm: Any, reader: Any, quick: 
         loop.observe(np.array([ep.inflow[t]]))
         fc = loop.last_forecast
         assert fc is not None and ctrl.forecast is fc
-        np.testing.assert_allclose(fc.probabilities, quick.probabilities[0, t], atol=1e-9)
+        np.testing.assert_allclose(fc.probabilities, quick.probabilities["direct"][0, t], atol=1e-9)
         assert float(mpc.opt_p_num["_tvp", 2, "inflow"]) == pytest.approx(float(fc.mean[2, 0]))
     assert tank_events.label(ep.phases[0], "kinds") in lib.names

@@ -19,6 +19,7 @@ same episodes (:mod:`.tank_events`) for each:
   by an :class:`~instructmpc.TrustGate` (loss ``"mse"``, adaptive step), driven through
   ``im.InstructMPC(ForecastMPC(...), l2d, None, learning=False, gate=...)``; the gate's state is
   carried across the episodes in their order (it starts at ``λ = gate_lam0`` in episode 0);
+- ``l2d_direct_gated``: the same gate on the direct reader (what it does on a softer reader);
 - ``perfect_reader``: all probability on the message's true scenario (the best any reader can do
   with these scenarios);
 - ``oracle``: the true future inflow (what no forecast can beat).
@@ -26,12 +27,13 @@ same episodes (:mod:`.tank_events`) for each:
 Outputs in ``--out`` (:mod:`.tank_outputs`): ``summary.csv`` (per method: total cost, cost
 relative to ``zero``, levels, and the measured per-step costs of the bridge, the solver and the
 L2D), ``episodes.csv``, ``reader.csv`` / ``reader_channel.csv`` (the readers' accuracy),
-``gate.csv`` (λ per episode), ``run.json`` and ``tank.png``.
+``gate.csv`` (λ per gated method and episode), ``run.json`` and ``tank.png``.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
 import warnings
 from collections.abc import Sequence
@@ -62,11 +64,20 @@ METHODS: tuple[str, ...] = (
     "l2d_stochastic",
     "l2d_channel",
     "l2d_gated",
+    "l2d_direct_gated",
     "perfect_reader",
     "oracle",
 )
 #: The reader each method reads the messages with ("" for none); ``l2d_gated``'s is the config's.
-_READER = {"l2d": "direct", "l2d_robust": "direct", "l2d_stochastic": "direct", "l2d_channel": "channel"}
+_READER = {
+    "l2d": "direct",
+    "l2d_robust": "direct",
+    "l2d_stochastic": "direct",
+    "l2d_channel": "channel",
+    "l2d_direct_gated": "direct",
+}
+#: The methods whose forecast goes through a TrustGate.
+GATED: tuple[str, ...] = ("l2d_gated", "l2d_direct_gated")
 make_reader = rd.make_reader
 
 
@@ -155,11 +166,15 @@ class TankResult:
         l2d_seconds: ``{reader: s}`` mean seconds of the reader per message (one message per
             call on a cold cache, as online; ``timing_messages`` of them).
         probabilities: ``{reader: (episodes, T, S)}`` each reader's probabilities.
-        lambdas: ``{"l2d_gated": (episodes, T)}`` the gate's λ at each step (what the step was
+        lambdas: ``{gated method: (episodes, T)}`` the gate's λ at each step (what the step was
             gated with).
-        gate_updates: the gate's gradient steps applied by the end of each episode.
-        gate: the gate's settings and end state (for ``run.json``).
+        gate_updates: ``{gated method: [updates]}`` the gate's gradient steps applied by the end
+            of each episode.
+        gate: ``{gated method: {...}}`` the gate's settings and end state (for ``run.json``).
         readers: each reader's prompt settings (for ``run.json``).
+        load_average: the machine's 1-minute load average at the start and the end of the run
+            (the timings depend on it: the cores may be shared).
+        seconds: the run's wall time.
         episodes: the episodes.
         library: the scenarios.
         model: the language model's identifier.
@@ -173,12 +188,14 @@ class TankResult:
     l2d_seconds: dict[str, float] = field(default_factory=dict)
     probabilities: dict[str, NDArray[np.float64]] = field(default_factory=dict)
     lambdas: dict[str, NDArray[np.float64]] = field(default_factory=dict)
-    gate_updates: list[int] = field(default_factory=list)
-    gate: dict[str, Any] = field(default_factory=dict)
+    gate_updates: dict[str, list[int]] = field(default_factory=dict)
+    gate: dict[str, dict[str, Any]] = field(default_factory=dict)
     readers: dict[str, dict[str, Any]] = field(default_factory=dict)
     episodes: list[ev.TankEpisode] = field(default_factory=list)
     library: ScenarioLibrary | None = None
     model: str = ""
+    load_average: list[float] = field(default_factory=list)
+    seconds: float = float("nan")
 
     def reader_of(self, method: str) -> str:
         """The reader ``method`` reads the messages with (``""``: none)."""
@@ -282,6 +299,7 @@ def _read(res: TankResult, readers: dict[str, LanguageToDistribution], say: Any)
     texts = [t for ep in res.episodes for t in ep.texts]
     for name, reader in readers.items():
         cold = reader.with_backend(reader.backend)  # empty caches: the timed messages are read afresh
+        cold.probabilities([ev.CALIBRATION[0]])  # untimed: the one-off content-free scores of calibration
         spent = []
         for text in texts[: cfg.timing_messages]:  # one message per call, as the loop does online
             start = time.perf_counter()
@@ -303,8 +321,8 @@ def _read(res: TankResult, readers: dict[str, LanguageToDistribution], say: Any)
         )
 
 
-def _run_gated(res: TankResult, reader: LanguageToDistribution) -> dict[str, list[Any]]:
-    """``l2d_gated``: one InstructMPC loop with a TrustGate over the episodes in order."""
+def _run_gated(res: TankResult, method: str, reader: LanguageToDistribution) -> dict[str, list[Any]]:
+    """A gated method: one InstructMPC loop with a TrustGate over the episodes in order."""
     cfg = res.config
     gate = TrustGate(lam0=cfg.gate_lam0, step="adaptive", loss="mse")
     ctrl = _EpisodeMPC(cfg)
@@ -329,10 +347,10 @@ def _run_gated(res: TankResult, reader: LanguageToDistribution) -> dict[str, lis
         out["costs"].append(closed_loop_cost(np.array(hs), np.array(qs)))
         out["bridge"] += ctrl.current.timings["bridge"]
         out["solve"] += ctrl.current.timings["solve"]
-        res.gate_updates.append(int(gate.stats["updates"]))
-    res.lambdas["l2d_gated"] = np.array(out["lambdas"])
-    res.gate = {
-        "reader": cfg.gate_reader,
+        res.gate_updates.setdefault(method, []).append(int(gate.stats["updates"]))
+    res.lambdas[method] = np.array(out["lambdas"])
+    res.gate[method] = {
+        "reader": res.reader_of(method),
         "lam0": cfg.gate_lam0,
         "loss": gate.loss,
         "step": gate.step,
@@ -359,8 +377,9 @@ def run(config: TankConfig = TankConfig(), *, model: Any = None, log: Any = prin
     import_do_mpc()  # the clear error first, before the language model is loaded
     say = log or (lambda *a: None)
     cfg = config
+    started = time.perf_counter()
     lib = ev.scenario_library(cfg.n_horizon, cfg.scenarios)
-    res = TankResult(cfg, library=lib)
+    res = TankResult(cfg, library=lib, load_average=[_load()])
     res.episodes = [ev.episode(np.random.default_rng([cfg.seed, e]), cfg.T) for e in range(cfg.episodes)]
     readers: dict[str, LanguageToDistribution] = {}
     if cfg.readers():
@@ -369,8 +388,8 @@ def run(config: TankConfig = TankConfig(), *, model: Any = None, log: Any = prin
         res.model = str(getattr(first.backend, "identifier", type(first.backend).__name__))
         _read(res, readers, say)
     for method in cfg.methods:
-        if method == "l2d_gated":
-            got = _run_gated(res, readers[cfg.gate_reader])
+        if method in GATED:
+            got = _run_gated(res, method, readers[res.reader_of(method)])
             costs, levels, flows, bridge, solve = (got[k] for k in ("costs", "levels", "flows", "bridge", "solve"))
         else:
             costs, levels, flows, bridge, solve = [], [], [], [], []
@@ -395,9 +414,19 @@ def run(config: TankConfig = TankConfig(), *, model: Any = None, log: Any = prin
         res.flows[method] = np.array(flows)
         res.timings[method] = {"bridge": float(np.mean(bridge)), "solve": float(np.mean(solve))}
         say(f"{method}: cost {np.sum(costs):.3f} (bridge {1e3 * np.mean(bridge):.3f} ms/step)")
-    if res.gate:
-        say(f"gate: λ ended at {res.gate['lambda_end']:.3f} after {res.gate['updates']} updates")
+    for method, gate in res.gate.items():
+        say(f"{method}: the gate's λ ended at {gate['lambda_end']:.3f} after {gate['updates']} updates")
+    res.load_average.append(_load())
+    res.seconds = round(time.perf_counter() - started, 1)
     return res
+
+
+def _load() -> float:
+    """The 1-minute load average (NaN where the platform has none)."""
+    try:
+        return round(os.getloadavg()[0], 2)
+    except OSError:  # pragma: no cover - platforms without getloadavg
+        return float("nan")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

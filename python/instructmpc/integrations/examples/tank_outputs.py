@@ -83,14 +83,15 @@ def reader_rows(res: TankResult, reader: str) -> list[list[Any]]:
 
 
 def gate_rows(res: TankResult) -> list[list[Any]]:
-    """The rows of ``gate.csv``: per episode (in the order the gate saw them), λ at its first and
-    last step, its mean, and the gate's updates so far."""
-    lam = res.lambdas["l2d_gated"]
-    rows: list[list[Any]] = [["episode", "lambda_first", "lambda_last", "lambda_mean", "lambda_min", "updates"]]
-    for e in range(lam.shape[0]):
-        rows.append(
-            [e, float(lam[e, 0]), float(lam[e, -1]), float(lam[e].mean()), float(lam[e].min()), res.gate_updates[e]]
-        )
+    """The rows of ``gate.csv``: per gated method and episode (in the order the gate saw them),
+    λ at its first and last step, its mean and minimum, and the gate's updates so far."""
+    rows: list[list[Any]] = [
+        ["method", "episode", "lambda_first", "lambda_last", "lambda_mean", "lambda_min", "updates"]
+    ]
+    for method, lam in res.lambdas.items():
+        for e in range(lam.shape[0]):
+            first, last, mean, low = (float(v) for v in (lam[e, 0], lam[e, -1], lam[e].mean(), lam[e].min()))
+            rows.append([method, e, first, last, mean, low, res.gate_updates[method][e]])
     return rows
 
 
@@ -108,7 +109,7 @@ def write_outputs(res: TankResult, out: str | Path, *, plot: bool = True) -> Pat
     for reader, name in (("direct", "reader.csv"), ("channel", "reader_channel.csv")):
         if reader in res.probabilities and res.library is not None:
             atomic_write_text(out / name, _csv(reader_rows(res, reader)))
-    if "l2d_gated" in res.lambdas:
+    if res.lambdas:
         atomic_write_text(out / "gate.csv", _csv(gate_rows(res)))
     info = {
         "config": asdict(res.config),
@@ -117,6 +118,8 @@ def write_outputs(res: TankResult, out: str | Path, *, plot: bool = True) -> Pat
         "gate": res.gate,
         "scenarios": {n: res.library[n][:, 0].round(4).tolist() for n in res.library.names} if res.library else {},
         "versions": {"do_mpc": do_mpc.__version__, "casadi": str(getattr(casadi, "__version__", "?"))},
+        "load_average": res.load_average,
+        "seconds": res.seconds,
         "command": "python -m instructmpc.integrations.examples.tank",
     }
     atomic_write_text(out / "run.json", json.dumps(info, indent=2) + "\n")
@@ -141,9 +144,10 @@ def _plot(res: TankResult, path: Path) -> None:
         for i, (reader, P) in enumerate(res.probabilities.items()):
             mean = P[0] @ res.library.trajectories[:, :, 0]  # (T, k)
             ax[0].step(t, mean[:, 0], where="pre", color=f"C{i + 1}", label=f"{reader} reader (this minute)")
-    if "l2d_gated" in res.lambdas:
+    if res.lambdas:
         twin = ax[0].twinx()
-        twin.plot(t, res.lambdas["l2d_gated"][0], color="grey", ls=":", label="gate λ")
+        for j, (method, lam) in enumerate(res.lambdas.items()):
+            twin.plot(t, lam[0], color="grey", ls=(":", "-.")[j % 2], label=f"λ of {method}")
         twin.set_ylim(-0.05, 1.05)
         twin.set_ylabel("gate λ")
         twin.legend(fontsize=8, loc="lower right")
