@@ -8,6 +8,7 @@ the L2D's forecast beats no forecast in closed loop.
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -325,10 +326,11 @@ def test_the_docs_example_runs(dm: Any) -> None:
     assert float(space["mpc"].opt_p_num["_tvp", 2, "inflow"]) == pytest.approx(0.7 * 1.5)
 
 
-def _table(doc: str, after: str) -> dict[str, list[str]]:
-    """The rows of the first Markdown table after the line starting with ``after``: method -> cells."""
+def _table(doc: str, after: str, head: str = "| method") -> dict[str, list[str]]:
+    """The rows of the first Markdown table after the line starting with ``after`` whose header
+    starts with ``head``: first cell -> the other cells."""
     lines = doc[doc.index(after) :].splitlines()
-    start = next(i for i, ln in enumerate(lines) if ln.startswith("| method"))
+    start = next(i for i, ln in enumerate(lines) if ln.startswith(head))
     rows = {}
     for ln in lines[start + 2 :]:
         if not ln.startswith("|"):
@@ -344,30 +346,74 @@ def _csv_rows(path: Path) -> dict[str, dict[str, str]]:
 
 
 def _check_quoted(table: dict[str, list[str]], csv: dict[str, dict[str, str]], columns: tuple[str, ...]) -> None:
-    """Every cell of the doc's table is the CSV's value at the doc's precision."""
+    """Every cell of the doc's table is the CSV's value at the doc's precision ("–": empty)."""
     assert set(table) == set(csv)
     for method, cells in table.items():
         for col, cell in zip(columns, cells, strict=True):
+            if cell == "–":
+                assert csv[method][col] == "", (method, col)
+                continue
             digits = len(cell.split(".")[1]) if "." in cell else 0
             assert float(cell) == round(float(csv[method][col]), digits), (method, col, cell, csv[method][col])
 
 
+def _selection_rows(path: Path) -> dict[str, dict[str, str]]:
+    """channel_selection.csv keyed as the doc's table: ``direct``, ``zero``, ``perfect_reader``,
+    ``channel <wording>[ +ex][ +cal]``."""
+    lines = [r.split(",") for r in path.read_text().splitlines()]
+    out = {}
+    for r in lines[1:]:
+        row = dict(zip(lines[0], r, strict=True))
+        key = row["reader"]
+        if key == "channel":
+            key += f" {row['wording']}" + " +ex" * (row["examples"] == "True") + " +cal" * (row["calibrated"] == "True")
+        out[key] = row
+    return out
+
+
 def test_the_docs_quote_the_committed_results() -> None:
-    doc = (ROOT / "docs" / "do-mpc.md").read_text()
+    doc = " ".join((ROOT / "docs" / "do-mpc.md").read_text().split())  # sentences may wrap anywhere
+    raw = (ROOT / "docs" / "do-mpc.md").read_text()
     res = ROOT / "results" / "do-mpc"
     main = _csv_rows(res / "summary.csv")
     cols = ("cost", "cost_vs_zero", "bridge_ms_per_step", "solve_ms_per_step", "l2d_ms_per_step")
-    _check_quoted(_table(doc, "**Committed run**"), main, cols)
-    assert float(main["l2d"]["cost"]) < float(main["zero"]["cost"])  # the committed run meets the target
-    _check_quoted(_table(doc, "**A finer scenario set"), _csv_rows(res / "phases" / "summary.csv"), cols[:2])
-    for sub, pct in (("", 92), ("phases", 50)):  # the reader accuracies quoted in the text
-        assert round(100 * float(_csv_rows(res / sub / "reader.csv")["all"]["read_right"])) == pct
+    _check_quoted(_table(raw, "**Committed run**"), main, cols)
+    cost = {m: float(r["cost"]) for m, r in main.items()}
+    assert cost["l2d"] < cost["zero"] and cost["l2d_channel"] < cost["l2d"]  # the committed run meets the target
+    assert cost["l2d_channel"] < min(cost["l2d_gated"], cost["l2d_direct_gated"])  # "the gate does not help here"
+    _check_quoted(_table(raw, "**A finer scenario set"), _csv_rows(res / "phases" / "summary.csv"), cols[:2])
+    selection = _selection_rows(res / "channel_selection.csv")
+    _check_quoted(_table(raw, "### Choosing", "| reader"), selection, ("accuracy", "mean_p_true", "forecast_error"))
+    sel = json.loads((res / "channel_selection.json").read_text())
+    assert f"the {sel['history']['messages']} messages of the first history episode" in doc
+    assert sel["history"]["episodes"] == 1 and f"{sel['seconds']:.0f} s" in doc
+    # the reader accuracies and sharpness quoted in the text
+    for sub, name, pct in (("", "reader.csv", 92), ("", "reader_channel.csv", 97), ("phases", "reader.csv", 50)):
+        assert round(100 * float(_csv_rows(res / sub / name)["all"]["read_right"])) == pct
         assert f"{pct} %" in doc
-    p_true = float(_csv_rows(res / "reader.csv")["all"]["mean_p_true"])
-    assert f"mean `p` of the true scenario {p_true:.2f}" in doc
-    episodes = [r.split(",") for r in (res / "episodes.csv").read_text().splitlines()]
-    l2d, zero = episodes[0].index("l2d"), episodes[0].index("zero")
-    assert all(float(r[l2d]) < float(r[zero]) for r in episodes[1:])  # "every episode"
+    for name in ("reader.csv", "reader_channel.csv"):
+        p_true = float(_csv_rows(res / name)["all"]["mean_p_true"])
+        assert f"mean `p` of the true scenario {p_true:.2f}" in doc
+    surge = _csv_rows(res / "reader_channel.csv")["surge"]
+    assert f"{100 * float(surge['read_right']):.0f} % of the {surge['messages']} surge messages" in doc
+    # per episode: "every episode", and the gate's price in episode 0
+    lines = [r.split(",") for r in (res / "episodes.csv").read_text().splitlines()]
+    ep = {m: [float(r[lines[0].index(m)]) for r in lines[1:]] for m in lines[0][1:]}
+    assert all(c < d < z for c, d, z in zip(ep["l2d_channel"], ep["l2d"], ep["zero"], strict=True))
+    for gated, plain in (("l2d_gated", "l2d_channel"), ("l2d_direct_gated", "l2d")):
+        assert f"{ep[gated][0]:.2f} against {ep[plain][0]:.2f}" in doc
+        assert all(abs(g / p - 1) < 0.01 for g, p in zip(ep[gated][1:], ep[plain][1:], strict=True))  # "within 1 %"
+    # the gate: λ in episode 0 and after, and where it ended
+    gate = [r.split(",") for r in (res / "gate.csv").read_text().splitlines()]
+    g = [dict(zip(gate[0], r, strict=True)) for r in gate[1:]]
+    assert all(float(r["lambda_min"]) == 0.0 for r in g if r["episode"] == "0")  # "λ falls to 0"
+    assert all(float(r["lambda_min"]) >= 0.80 for r in g if r["episode"] != "0")  # "between 0.80 and 1"
+    info = json.loads((res / "run.json").read_text())
+    for method, reader in (("l2d_gated", "channel"), ("l2d_direct_gated", "direct")):
+        assert f"the gate on the {reader} reader ends at λ = {info['gate'][method]['lambda_end']:.2f}" in doc
+    assert f"({info['gate']['l2d_gated']['updates']} updates in all)" in doc
+    assert info["model"] == "bundled:SmolLM2-135M-Instruct" and f'"model": "{info["model"]}"' in doc
+    assert f"load average {info['load_average'][0]:.2f}" in doc and f"took {info['seconds']:.0f} s" in doc
 
 
 # -- the readers' selection and the gate, without the language model ----------------------------
