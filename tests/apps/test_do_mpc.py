@@ -518,6 +518,17 @@ def test_the_channel_settings_are_the_committed_selection() -> None:
     )  # fmt: skip
 
 
+def test_the_channel_wording_is_checked_only_where_a_channel_reader_runs() -> None:
+    from instructmpc.integrations.examples import tank
+
+    assert tank.TankConfig(scenarios="phases", methods=("zero", "l2d")).readers() == ("direct",)  # the phases run
+    with pytest.raises(InvalidArgumentError) as info:  # "sources" is a wording of the three kinds only
+        tank.TankConfig(scenarios="phases", methods=("l2d_channel",))
+    assert info.value.argument == "channel_wording"
+    cfg = tank.TankConfig(scenarios="phases", methods=("l2d_channel", "l2d_gated"), channel_wording="library")
+    assert cfg.readers() == ("channel",)
+
+
 def test_the_selection_reads_the_scenario_history() -> None:
     """``history_episodes`` are the episodes the scenarios were estimated from: their windows give
     the library's trajectories (not the evaluation episodes: those are drawn from other seeds)."""

@@ -137,7 +137,7 @@ class TankConfig:
             raise InvalidArgumentError("methods", f"expected a non-empty subset of {METHODS}, got {self.methods}")
         if self.gate_reader not in ("direct", "channel"):
             raise InvalidArgumentError("gate_reader", f"must be 'direct' or 'channel', got {self.gate_reader!r}")
-        if self.channel_wording not in rd.WORDINGS[self.scenarios]:
+        if "channel" in self.readers() and self.channel_wording not in rd.WORDINGS[self.scenarios]:
             raise InvalidArgumentError(
                 "channel_wording",
                 f"expected one of {sorted(rd.WORDINGS[self.scenarios])}, got {self.channel_wording!r}",
@@ -441,6 +441,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=None)
     ap.add_argument("--scenarios", choices=sorted(ev.SCENARIO_SETS), default=None)
     ap.add_argument("--methods", nargs="+", choices=METHODS, default=None)
+    ap.add_argument(
+        "--channel-wording",
+        choices=sorted({w for ws in rd.WORDINGS.values() for w in ws}),
+        default=None,
+        help="the channel reader's scenario sentences (tank_readers.WORDINGS; 'phases' has only 'library')",
+    )
     ap.add_argument("--no-plot", action="store_true")
     args = ap.parse_args(argv)
     base = QUICK if args.quick else TankConfig()
@@ -451,6 +457,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             ("T", args.T),
             ("seed", args.seed),
             ("scenarios", args.scenarios),
+            ("channel_wording", args.channel_wording),
         )
         if v is not None
     }
