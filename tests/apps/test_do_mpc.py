@@ -382,6 +382,7 @@ def test_the_docs_quote_the_committed_results() -> None:
     assert cost["l2d"] < cost["zero"] and cost["l2d_channel"] < cost["l2d"]  # the committed run meets the target
     assert cost["l2d_channel"] < min(cost["l2d_gated"], cost["l2d_direct_gated"])  # "the gate does not help here"
     _check_quoted(_table(raw, "**A finer scenario set"), _csv_rows(res / "phases" / "summary.csv"), cols[:2])
+    assert f"{json.loads((res / 'phases' / 'run.json').read_text())['seconds']:.0f} s: two-token" in doc
     selection = _selection_rows(res / "channel_selection.csv")
     _check_quoted(_table(raw, "### Choosing", "| reader"), selection, ("accuracy", "mean_p_true", "forecast_error"))
     sel = json.loads((res / "channel_selection.json").read_text())
