@@ -8,6 +8,7 @@ the L2D's forecast beats no forecast in closed loop.
 
 from __future__ import annotations
 
+import json
 import re
 import subprocess
 import sys
@@ -325,10 +326,11 @@ def test_the_docs_example_runs(dm: Any) -> None:
     assert float(space["mpc"].opt_p_num["_tvp", 2, "inflow"]) == pytest.approx(0.7 * 1.5)
 
 
-def _table(doc: str, after: str) -> dict[str, list[str]]:
-    """The rows of the first Markdown table after the line starting with ``after``: method -> cells."""
+def _table(doc: str, after: str, head: str = "| method") -> dict[str, list[str]]:
+    """The rows of the first Markdown table after the line starting with ``after`` whose header
+    starts with ``head``: first cell -> the other cells."""
     lines = doc[doc.index(after) :].splitlines()
-    start = next(i for i, ln in enumerate(lines) if ln.startswith("| method"))
+    start = next(i for i, ln in enumerate(lines) if ln.startswith(head))
     rows = {}
     for ln in lines[start + 2 :]:
         if not ln.startswith("|"):
@@ -344,30 +346,203 @@ def _csv_rows(path: Path) -> dict[str, dict[str, str]]:
 
 
 def _check_quoted(table: dict[str, list[str]], csv: dict[str, dict[str, str]], columns: tuple[str, ...]) -> None:
-    """Every cell of the doc's table is the CSV's value at the doc's precision."""
+    """Every cell of the doc's table is the CSV's value at the doc's precision ("–": empty)."""
     assert set(table) == set(csv)
     for method, cells in table.items():
         for col, cell in zip(columns, cells, strict=True):
+            if cell == "–":
+                assert csv[method][col] == "", (method, col)
+                continue
             digits = len(cell.split(".")[1]) if "." in cell else 0
             assert float(cell) == round(float(csv[method][col]), digits), (method, col, cell, csv[method][col])
 
 
+def _selection_rows(path: Path) -> dict[str, dict[str, str]]:
+    """channel_selection.csv keyed as the doc's table: ``direct``, ``zero``, ``perfect_reader``,
+    ``channel <wording>[ +ex][ +cal]``."""
+    lines = [r.split(",") for r in path.read_text().splitlines()]
+    out = {}
+    for r in lines[1:]:
+        row = dict(zip(lines[0], r, strict=True))
+        key = row["reader"]
+        if key == "channel":
+            key += f" {row['wording']}" + " +ex" * (row["examples"] == "True") + " +cal" * (row["calibrated"] == "True")
+        out[key] = row
+    return out
+
+
 def test_the_docs_quote_the_committed_results() -> None:
-    doc = (ROOT / "docs" / "do-mpc.md").read_text()
+    doc = " ".join((ROOT / "docs" / "do-mpc.md").read_text().split())  # sentences may wrap anywhere
+    raw = (ROOT / "docs" / "do-mpc.md").read_text()
     res = ROOT / "results" / "do-mpc"
     main = _csv_rows(res / "summary.csv")
     cols = ("cost", "cost_vs_zero", "bridge_ms_per_step", "solve_ms_per_step", "l2d_ms_per_step")
-    _check_quoted(_table(doc, "**Committed run**"), main, cols)
-    assert float(main["l2d"]["cost"]) < float(main["zero"]["cost"])  # the committed run meets the target
-    _check_quoted(_table(doc, "**A finer scenario set"), _csv_rows(res / "phases" / "summary.csv"), cols[:2])
-    for sub, pct in (("", 92), ("phases", 50)):  # the reader accuracies quoted in the text
-        assert round(100 * float(_csv_rows(res / sub / "reader.csv")["all"]["read_right"])) == pct
+    _check_quoted(_table(raw, "**Committed run**"), main, cols)
+    cost = {m: float(r["cost"]) for m, r in main.items()}
+    assert cost["l2d"] < cost["zero"] and cost["l2d_channel"] < cost["l2d"]  # the committed run meets the target
+    assert cost["l2d_channel"] < min(cost["l2d_gated"], cost["l2d_direct_gated"])  # "the gate does not help here"
+    _check_quoted(_table(raw, "**A finer scenario set"), _csv_rows(res / "phases" / "summary.csv"), cols[:2])
+    assert f"{json.loads((res / 'phases' / 'run.json').read_text())['seconds']:.0f} s: two-token" in doc
+    selection = _selection_rows(res / "channel_selection.csv")
+    _check_quoted(_table(raw, "### Choosing", "| reader"), selection, ("accuracy", "mean_p_true", "forecast_error"))
+    sel = json.loads((res / "channel_selection.json").read_text())
+    assert f"the {sel['history']['messages']} messages of the first history episode" in doc
+    assert sel["history"]["episodes"] == 1 and f"{sel['seconds']:.0f} s" in doc
+    # the reader accuracies and sharpness quoted in the text
+    for sub, name, pct in (("", "reader.csv", 92), ("", "reader_channel.csv", 97), ("phases", "reader.csv", 50)):
+        assert round(100 * float(_csv_rows(res / sub / name)["all"]["read_right"])) == pct
         assert f"{pct} %" in doc
-    p_true = float(_csv_rows(res / "reader.csv")["all"]["mean_p_true"])
-    assert f"mean `p` of the true scenario {p_true:.2f}" in doc
-    episodes = [r.split(",") for r in (res / "episodes.csv").read_text().splitlines()]
-    l2d, zero = episodes[0].index("l2d"), episodes[0].index("zero")
-    assert all(float(r[l2d]) < float(r[zero]) for r in episodes[1:])  # "every episode"
+    for name in ("reader.csv", "reader_channel.csv"):
+        p_true = float(_csv_rows(res / name)["all"]["mean_p_true"])
+        assert f"mean `p` of the true scenario {p_true:.2f}" in doc
+    surge = _csv_rows(res / "reader_channel.csv")["surge"]
+    assert f"{100 * float(surge['read_right']):.0f} % of the {surge['messages']} surge messages" in doc
+    # per episode: "every episode", and the gate's price in episode 0
+    lines = [r.split(",") for r in (res / "episodes.csv").read_text().splitlines()]
+    ep = {m: [float(r[lines[0].index(m)]) for r in lines[1:]] for m in lines[0][1:]}
+    assert all(c < d < z for c, d, z in zip(ep["l2d_channel"], ep["l2d"], ep["zero"], strict=True))
+    for gated, plain in (("l2d_gated", "l2d_channel"), ("l2d_direct_gated", "l2d")):
+        assert f"{ep[gated][0]:.2f} against {ep[plain][0]:.2f}" in doc
+        assert all(abs(g / p - 1) < 0.01 for g, p in zip(ep[gated][1:], ep[plain][1:], strict=True))  # "within 1 %"
+    # the gate: λ in episode 0 and after, and where it ended
+    gate = [r.split(",") for r in (res / "gate.csv").read_text().splitlines()]
+    g = [dict(zip(gate[0], r, strict=True)) for r in gate[1:]]
+    assert all(float(r["lambda_min"]) == 0.0 for r in g if r["episode"] == "0")  # "λ falls to 0"
+    assert all(float(r["lambda_min"]) >= 0.80 for r in g if r["episode"] != "0")  # "between 0.80 and 1"
+    info = json.loads((res / "run.json").read_text())
+    for method, reader in (("l2d_gated", "channel"), ("l2d_direct_gated", "direct")):
+        assert f"the gate on the {reader} reader ends at λ = {info['gate'][method]['lambda_end']:.2f}" in doc
+    assert f"({info['gate']['l2d_gated']['updates']} updates in all)" in doc
+    assert info["model"] == "bundled:SmolLM2-135M-Instruct" and f'"model": "{info["model"]}"' in doc
+    assert f"load average {info['load_average'][0]:.2f}" in doc and f"took {info['seconds']:.0f} s" in doc
+
+
+# -- the readers' selection and the gate, without the language model ----------------------------
+class KeywordBackend:
+    """A stand-in language model for the direct reader: score 2 for the kind of event the
+    message's words name, 0 for the others (so ``p ≈ 0.79`` on it), and one kind wrong on
+    purpose (the tanker truck reads as a surge), so that the forecast is imperfect."""
+
+    version = 0
+    identifier = "keywords"
+    WORDS = (("quiet", "routine", "normal", "usual"), ("storm", "upstream", "dam", "tanker"), ("fire", "irrigation"))
+
+    def score(self, prefix: str, suffixes: Any, candidates: Any) -> np.ndarray:
+        out = np.zeros((len(suffixes), len(candidates)))
+        for i, text in enumerate(suffixes):
+            for j, words in enumerate(self.WORDS):
+                out[i, j] = 2.0 * any(w in text.lower() for w in words)
+        return out
+
+
+def replay_gate(means: list[np.ndarray], inflows: list[np.ndarray], k: int, lam0: float) -> tuple[np.ndarray, float]:
+    """λ at every step by docs/gate.md's rule, written out: the step s forecast ``λ_s m_s``
+    (``m_s (k,)`` the un-gated mean); at global step τ the window of s = τ − k + 1 (cut at its
+    episode's end) is revealed, ``g = 2 Σ_j (λ_s m_{s,j} − w_{s+j}) m_{s,j}``, and
+    ``λ ← clip(λ − g / √((2k − 1)(g0² + Σ g²)), 0, 1)``, with g0 the first window's gradient bound
+    ``max(|g(0)|, |g(1)|)``. The state runs on across the episodes, in order. Returns the λ of
+    every step and the last λ (after the last update)."""
+    w = np.concatenate(inflows)
+    ends = np.cumsum([len(d) for d in inflows])
+    end_of = np.repeat(ends, [len(d) for d in inflows])  # the global step each step's episode ends at
+    m = np.concatenate(means)  # (total, k)
+    lam, acc, g0, out = lam0, 0.0, None, []
+    used: list[float] = []
+    for tau in range(len(w)):
+        out.append(lam)
+        used.append(lam)
+        s = tau - k + 1
+        if s < 0:
+            continue
+        stop = min(s + k, tau + 1, int(end_of[s]))
+        win, ms = w[s:stop], m[s, : stop - s]
+        g = 2.0 * float(np.dot(used[s] * ms - win, ms))
+        if g0 is None:
+            bound = max(abs(2.0 * float(np.dot(-win, ms))), abs(2.0 * float(np.dot(ms - win, ms))))
+            g0 = bound if bound > 0 else None
+        acc += g * g
+        if g0 is None and g != 0.0:
+            g0 = abs(g)
+        eta = 0.0 if g0 is None else 1.0 / np.sqrt((2 * k - 1) * (g0 * g0 + acc))
+        lam = min(1.0, max(0.0, lam - eta * g))
+    return np.array(out), lam
+
+
+def _check_gate(res: Any, method: str = "l2d_gated") -> np.ndarray:
+    """A gated row's λ against :func:`replay_gate` on the same probabilities and inflows."""
+    lib, cfg = res.library, res.config
+    P = res.probabilities[res.reader_of(method)]
+    means = [np.einsum("ts,sk->tk", P[e], lib.trajectories[:, :, 0]) for e in range(cfg.episodes)]
+    want, last = replay_gate(means, [ep.inflow for ep in res.episodes], cfg.n_horizon, cfg.gate_lam0)
+    got = res.lambdas[method].ravel()
+    assert np.all((got >= 0.0) & (got <= 1.0))
+    np.testing.assert_allclose(got, want, atol=1e-9)
+    assert res.gate[method]["lambda_end"] == pytest.approx(last, abs=1e-9)
+    assert got[0] == cfg.gate_lam0 and np.ptp(got) > 0.01  # it starts at λ0 and learns
+    return got
+
+
+def test_the_gated_row_follows_the_documented_gate_across_episodes(dm: Any) -> None:
+    from instructmpc.integrations.examples import tank, tank_events
+
+    lib = tank_events.scenario_library(10, "kinds")
+    l2d = im.LanguageToDistribution(lib, tank_events.TASKS["kinds"], KeywordBackend())
+    cfg = tank.TankConfig(
+        episodes=2, T=30, methods=("zero", "l2d", "l2d_gated"), gate_reader="direct", timing_messages=2
+    )
+    res = tank.run(cfg, model=l2d, log=None)
+    lam = _check_gate(res)
+    assert lam[30] != cfg.gate_lam0  # episode 1 starts where episode 0 left the gate, not at λ0
+    assert res.gate["l2d_gated"]["updates"] == 2 * 30 - 9  # every step's window but the last 9, still open at the end
+    # with λ = 1 the gated forecast is the un-gated one: the first steps (before any update) act alike
+    np.testing.assert_allclose(res.flows["l2d_gated"][0, :9], res.flows["l2d"][0, :9], atol=1e-6)
+    assert res.probabilities["direct"].shape == (2, 30, 3) and not res.model.startswith("bundled")
+
+
+def test_the_channel_settings_are_the_committed_selection() -> None:
+    """The example's channel reader and gated reader are the history selection's choice: the
+    channel variant with the smallest forecast error in channel_selection.csv (the first on a
+    tie), gated if it beats the direct reader there."""
+    from instructmpc.integrations.examples import tank, tank_readers
+
+    lines = [r.split(",") for r in (ROOT / "results" / "do-mpc" / "channel_selection.csv").read_text().splitlines()]
+    rows = [dict(zip(lines[0], r, strict=True)) for r in lines[1:]]
+    channel = [r for r in rows if r["reader"] == "channel"]
+    best = min(channel, key=lambda r: float(r["forecast_error"]))
+    direct = next(r for r in rows if r["reader"] == "direct")
+    c = tank_readers.CHANNEL
+    assert (best["wording"], best["examples"], best["calibrated"]) == (c.wording, str(c.examples), str(c.calibrated))
+    assert c.best_reader == ("channel" if float(best["forecast_error"]) < float(direct["forecast_error"]) else "direct")
+    cfg = tank.TankConfig()
+    assert (cfg.channel_wording, cfg.channel_examples, cfg.channel_calibrated, cfg.gate_reader) == (
+        c.wording, c.examples, c.calibrated, c.best_reader,
+    )  # fmt: skip
+
+
+def test_the_channel_wording_is_checked_only_where_a_channel_reader_runs() -> None:
+    from instructmpc.integrations.examples import tank
+
+    assert tank.TankConfig(scenarios="phases", methods=("zero", "l2d")).readers() == ("direct",)  # the phases run
+    with pytest.raises(InvalidArgumentError) as info:  # "sources" is a wording of the three kinds only
+        tank.TankConfig(scenarios="phases", methods=("l2d_channel",))
+    assert info.value.argument == "channel_wording"
+    cfg = tank.TankConfig(scenarios="phases", methods=("l2d_channel", "l2d_gated"), channel_wording="library")
+    assert cfg.readers() == ("channel",)
+
+
+def test_the_selection_reads_the_scenario_history() -> None:
+    """``history_episodes`` are the episodes the scenarios were estimated from: their windows give
+    the library's trajectories (not the evaluation episodes: those are drawn from other seeds)."""
+    from instructmpc.integrations.examples import tank_events, tank_readers
+    from instructmpc.l2d.scenarios import ScenarioLibrary
+
+    eps = tank_readers.history_episodes(200)
+    wins = np.concatenate([tank_events.windows(e.inflow, 10)[: e.T - 9] for e in eps])
+    labels = [tank_events.label(ph, "kinds") for e in eps for ph in e.phases[: e.T - 9]]
+    mine = ScenarioLibrary.from_windows(wins, labels, tank_events.KINDS)
+    np.testing.assert_allclose(mine.trajectories, tank_events.scenario_library(10).trajectories, atol=1e-12)
+    other = ScenarioLibrary.from_windows(wins[: len(wins) // 2], labels[: len(wins) // 2], tank_events.KINDS)
+    assert np.abs(other.trajectories - mine.trajectories).max() > 1e-3  # the comparison can fail
 
 
 # -- the example, with the bundled model ---------------------------------------------------------
@@ -379,11 +554,17 @@ def reader(dm: Any) -> Any:
     return tank.make_reader(tank_events.scenario_library(tank.QUICK.n_horizon, "kinds"), "kinds")
 
 
+QUICK_METHODS = ("zero", "l2d", "l2d_channel", "l2d_gated", "l2d_direct_gated", "oracle")
+
+
 @pytest.fixture(scope="module")
 def quick(reader: Any) -> Any:
+    """The quick configuration with the channel reader and the gate (one episode of 30 minutes)."""
+    import dataclasses
+
     from instructmpc.integrations.examples import tank
 
-    return tank.run(tank.QUICK, model=reader, log=None)
+    return tank.run(dataclasses.replace(tank.QUICK, methods=QUICK_METHODS, timing_messages=3), model=reader, log=None)
 
 
 @pytest.mark.model
@@ -395,6 +576,26 @@ def test_quick_example_the_l2d_forecast_beats_no_forecast(quick: Any) -> None:
 
 
 @pytest.mark.model
+def test_quick_example_the_channel_reader_and_the_gate(quick: Any) -> None:
+    from instructmpc.integrations.examples import tank_events, tank_readers
+
+    chosen = tank_readers.CHANNEL
+    channel = quick.readers["channel"]
+    assert channel["scoring"] == "channel" and channel["descriptions"] == tank_readers.WORDINGS["kinds"][chosen.wording]
+    assert channel["calibration"] == (list(tank_events.CALIBRATION) if chosen.calibrated else [])
+    assert (channel["examples"] != []) == chosen.examples
+    cost = {m: float(quick.costs[m].sum()) for m in QUICK_METHODS}
+    assert cost["oracle"] < cost["l2d_channel"] < cost["zero"], cost
+    assert quick.accuracy("channel") >= 0.7
+    lam = _check_gate(quick)  # the gate's λ is the documented rule's, in [0, 1]
+    _check_gate(quick, "l2d_direct_gated")
+    # the gated forecast is λ times the gated reader's: never worse than ignoring the text here
+    assert cost["l2d_gated"] < cost["zero"], cost
+    assert lam.min() < 1.0  # the gate did scale the forecast down at some step
+    assert quick.reader_of("l2d_gated") == chosen.best_reader
+
+
+@pytest.mark.model
 def test_quick_example_writes_its_outputs(quick: Any, tmp_path: Any) -> None:
     from instructmpc.integrations.examples import tank
 
@@ -403,11 +604,22 @@ def test_quick_example_writes_its_outputs(quick: Any, tmp_path: Any) -> None:
     head = rows[0].split(",")
     assert head[:4] == ["method", "episodes", "steps", "cost"] and "bridge_ms_per_step" in head
     table = {r.split(",")[0]: dict(zip(head, r.split(","), strict=True)) for r in rows[1:]}
-    assert set(table) == {"zero", "l2d", "oracle"}
+    assert set(table) == set(QUICK_METHODS)
     assert float(table["l2d"]["cost"]) == pytest.approx(float(quick.costs["l2d"].sum()), rel=1e-5)
     assert float(table["zero"]["cost_vs_zero"]) == 1.0
     assert float(table["l2d"]["bridge_ms_per_step"]) > 0 and float(table["l2d"]["l2d_ms_per_step"]) > 0
-    assert (out / "reader.csv").read_text().splitlines()[-1].startswith("all,30,")
+    gated = quick.reader_of("l2d_gated")
+    assert (
+        table["l2d_gated"]["l2d_ms_per_step"] == table["l2d" if gated == "direct" else "l2d_channel"]["l2d_ms_per_step"]
+    )
+    assert float(table["oracle"]["l2d_ms_per_step"]) == 0.0
+    for name in ("reader.csv", "reader_channel.csv"):
+        assert (out / name).read_text().splitlines()[-1].startswith("all,30,")
+    gate = [r.split(",") for r in (out / "gate.csv").read_text().splitlines()]
+    assert gate[0][:4] == ["method", "episode", "lambda_first", "lambda_last"] and len(gate) == 3
+    assert [r[0] for r in gate[1:]] == ["l2d_gated", "l2d_direct_gated"]
+    for r in gate[1:]:  # one episode of 30 steps: the last 9 windows are still open
+        assert float(r[2]) == 1.0 and int(r[-1]) == 30 - 9 and 0.0 <= float(r[5]) <= float(r[4]) <= 1.0
 
 
 @pytest.mark.model
@@ -428,6 +640,6 @@ def test_forecast_mpc_runs_in_the_instructmpc_loop(dm: Any, reader: Any, quick: 
         loop.observe(np.array([ep.inflow[t]]))
         fc = loop.last_forecast
         assert fc is not None and ctrl.forecast is fc
-        np.testing.assert_allclose(fc.probabilities, quick.probabilities[0, t], atol=1e-9)
+        np.testing.assert_allclose(fc.probabilities, quick.probabilities["direct"][0, t], atol=1e-9)
         assert float(mpc.opt_p_num["_tvp", 2, "inflow"]) == pytest.approx(float(fc.mean[2, 0]))
     assert tank_events.label(ep.phases[0], "kinds") in lib.names
