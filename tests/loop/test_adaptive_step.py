@@ -27,13 +27,9 @@ from instructmpc.theory import (
     learning_rates,
     theorem1_bound,
 )
+from tests.helpers.cart import A, B, K, Q, R
 from tests.helpers.deps import require
 
-A = np.array([[1.0, 0.5], [0.0, 1.0]])
-B = np.array([[0.0], [0.5]])
-Q = np.diag([1.0, 0.1])
-R = np.array([[0.1]])
-K = 3
 N = 2
 KICK = {"calm": 0.0, "push": 1.0, "pull": -1.0}
 W = np.stack([np.array([[0.0, v], [0.0, 0.0], [0.0, 0.0]]) for v in KICK.values()])  # (S, K, n)

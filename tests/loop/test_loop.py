@@ -16,20 +16,10 @@ import numpy as np
 import pytest
 
 import instructmpc as im
+from tests.helpers.cart import SCEN, TASK, A, B, K, Q, R
 from tests.helpers.paths import DOCS
 
-A = np.array([[1.0, 0.5], [0.0, 1.0]])
-B = np.array([[0.0], [0.5]])
-Q = np.diag([1.0, 0.1])
-R = np.array([[0.1]])
-K = 3
 T = 48
-SCEN = {
-    "calm": np.zeros((K, 2)),
-    "push": np.array([[0, 1.0], [0, 0], [0, 0]]),
-    "pull": np.array([[0, -1.0], [0, 0], [0, 0]]),
-}
-TASK = "Forecast of the force on a cart"
 CART = """
 import numpy as np
 A = np.array([[1.0, 0.5], [0.0, 1.0]]); B = np.array([[0.0], [0.5]])

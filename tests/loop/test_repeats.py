@@ -15,19 +15,9 @@ from instructmpc.finetune.pairs import PreferencePair
 from instructmpc.loop.dpo_learner import DpoLearnerSettings
 from instructmpc.loop.repeats import RepeatIndex
 from instructmpc.loop.training import recent_windows, select_pairs
+from tests.helpers.cart import SCEN, TASK, A, B, K, Q, R
 
-A = np.array([[1.0, 0.5], [0.0, 1.0]])
-B = np.array([[0.0], [0.5]])
-Q = np.diag([1.0, 0.1])
-R = np.array([[0.1]])
-K = 3
 T = 36
-SCEN = {
-    "calm": np.zeros((K, 2)),
-    "push": np.array([[0, 1.0], [0, 0], [0, 0]]),
-    "pull": np.array([[0, -1.0], [0, 0], [0, 0]]),
-}
-TASK = "Forecast of the force on a cart"
 #: the feed's whole vocabulary: four reports per label, twelve texts
 TEXTS = {
     "calm": ("All quiet.", "Nothing to report.", "The cart rests.", "No force on the cart."),

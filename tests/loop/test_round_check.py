@@ -15,14 +15,8 @@ from instructmpc.loop.dpo_learner import DpoLearnerSettings
 from instructmpc.loop.round_check import is_heldout, preference_accuracy, split_heldout
 from instructmpc.loop.rundir import MemoryPairStore
 from instructmpc.loop.training import run_round
+from tests.helpers.cart import SCEN, TASK
 
-K = 3
-SCEN = {
-    "calm": np.zeros((K, 2)),
-    "push": np.array([[0, 1.0], [0, 0], [0, 0]]),
-    "pull": np.array([[0, -1.0], [0, 0], [0, 0]]),
-}
-TASK = "Forecast of the force on a cart"
 WORDS = {
     "push": ("a push hits the cart now", "a shove forward now", "the cart is pushed now"),
     "pull": ("a pull hits the cart now", "a tug backward now", "the cart is pulled now"),
