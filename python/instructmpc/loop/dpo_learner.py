@@ -252,7 +252,10 @@ class DpoLearner:
                 continue
             for name, pairs in self._pairs_for(r, episode).items():
                 new[name] += self._index.record(name, pairs)
-        return self._store_new(new)
+        added = self._store_new(new)
+        if added:
+            self._maybe_train()
+        return added
 
     def _add_first_seen_pairs(self, revealed: Sequence[RevealedWindow], episode: int) -> int:
         """``repeats=0``: a context forms pairs at the first window it is ever revealed in."""
@@ -265,22 +268,20 @@ class DpoLearner:
             new_seen.append(context)
             for name, pairs in self._pairs_for(r, episode).items():
                 new[name] += self._index.record(name, pairs)
-        added = self._store_new(new, train=False)
+        added = self._store_new(new)
         if new_seen:  # after the pairs: a crash in between forms them again (the store de-duplicates)
             self._seen.add(new_seen)
         if added:
             self._maybe_train()
         return added
 
-    def _store_new(self, new: Mapping[str, Sequence[PreferencePair]], train: bool = True) -> int:
-        """Durably append each module's new pairs (one batch per module); a round if due."""
+    def _store_new(self, new: Mapping[str, Sequence[PreferencePair]]) -> int:
+        """Durably append each module's new pairs (one batch per module); returns how many."""
         added = 0
         for name, pairs in new.items():
             if pairs:
                 added += self._stores[name].append(pairs)
         self.stats["pairs_added"] += added
-        if added and train:
-            self._maybe_train()
         return added
 
     def _pairs_for(self, r: RevealedWindow, episode: int) -> dict[str, list[PreferencePair]]:
