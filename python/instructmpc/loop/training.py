@@ -163,8 +163,8 @@ def run_round(
             m = dpo_round(module, chosen, settings, round_index=round_index, pairs_in_store=len(stores[name]))
             metrics[name or "l2d"] = asdict(m)
     check = None
-    if before is not None and snapshot is not None and backend is not None:
-        after = preference_accuracy(modules, held)  # the same held-out pairs as before
+    if before is not None and snapshot is not None:  # snapshot: there was something to validate
+        after = preference_accuracy(modules, held)  # the same held-out pairs: not None
         after_acc = before[0] if after is None else after[0]
         check = RoundCheck(before[0], after_acc, before[1], tolerance, after_acc < before[0] - tolerance)
         if check.rejected:
