@@ -349,7 +349,8 @@ def test_cli_tiny_lm_run_is_killed_and_resumed(tmp_path) -> None:
     )
     rows = list(csv.DictReader((out / "summary.csv").read_text().splitlines()))
     assert [r["method"] for r in rows] == [
-        "classic", "prior", "zero_shot", "instructmpc", "zero_shot_scenario", "instructmpc_scenario", "oracle",
+        "classic", "prior", "zero_shot", "zero_shot_gated", "instructmpc", "instructmpc_gated", "zero_shot_scenario",
+        "zero_shot_scenario_gated", "instructmpc_scenario", "instructmpc_scenario_gated", "oracle",
     ]  # fmt: skip
     run = json.loads((out / "run.json").read_text())
     assert run["resumed"] and run["lm"]["rounds_done"] >= 1 and sum(run["fallbacks"].values()) == 0
@@ -361,4 +362,13 @@ def test_cli_tiny_lm_run_is_killed_and_resumed(tmp_path) -> None:
         zs0["results"]["zero_shot_scenario"]["cost"]
     )
     assert first["results"]["instructmpc"]["cost"] == pytest.approx(zs0["results"]["zero_shot"]["cost"])
+    # a gate starts at λ = 1 (the forecast as it is): on the first day of a pass a gated row is its
+    # ungated row, and the gates' states were saved per row
+    for row in ("zero_shot", "zero_shot_scenario"):
+        assert zs0["results"][f"{row}_gated"]["cost"] == pytest.approx(zs0["results"][row]["cost"], rel=1e-6)
+    assert sorted(p.name for p in (out / "gates").glob("*.npz")) == [
+        "instructmpc_gated.npz", "instructmpc_scenario_gated.npz",
+        "zero_shot_gated.npz", "zero_shot_scenario_gated.npz",
+    ]  # fmt: skip
+    assert set(run["lm"]["gates"]["zero_shot_gated"]) == {"baseline", "weather", "event"}
     assert (out / "loop" / "adapters").is_dir() and (out / "probabilities.npz").exists()

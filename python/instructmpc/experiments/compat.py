@@ -9,13 +9,17 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["ADDED_FIELDS", "with_added_fields"]
+__all__ = ["ADDED_FIELDS", "ROBOT_ADDED_FIELDS", "with_added_fields"]
 
 #: Fields added to the robot and energy configurations after runs were committed, with the
 #: value those runs used.
-ADDED_FIELDS: dict[str, Any] = {"repeats": 0, "validation": None}
+#: The gated rows' trust gate (``gate_lam0``, ``gate_step``): runs without them had no gated rows,
+#: so the defaults are what a resumed run adds.
+ADDED_FIELDS: dict[str, Any] = {"repeats": 0, "validation": None, "gate_lam0": 1.0, "gate_step": "adaptive"}
+#: Fields added to the robot configuration only: ``full`` (the runs before it ran every method).
+ROBOT_ADDED_FIELDS: dict[str, Any] = {**ADDED_FIELDS, "full": True}
 
 
-def with_added_fields(config: dict[str, Any]) -> dict[str, Any]:
-    """``config`` (a saved configuration dict) with the :data:`ADDED_FIELDS` it lacks."""
-    return {**ADDED_FIELDS, **config}
+def with_added_fields(config: dict[str, Any], added: dict[str, Any] = ADDED_FIELDS) -> dict[str, Any]:
+    """``config`` (a saved configuration dict) with the fields of ``added`` it lacks."""
+    return {**added, **config}

@@ -56,6 +56,7 @@ OUTPUTS: tuple[str, ...] = (
     "cumulative_savings.png",
     "lm_days.jsonl",
     "loop",
+    "gates",
     # earlier versions
     "daily_costs_zoom.png",
     "preferences_weather.jsonl",

@@ -13,18 +13,23 @@ __all__ = ["EVENT_PROBS", "HOURS", "LM_METHODS", "METHODS", "NO_LM_METHODS", "En
 #: Method rows of ``summary.csv``, in order. ``classic``: ŵ = 0 (the paper's classic MPC);
 #: ``prior``: the season's context-free average; ``zero_shot`` / ``instructmpc``: the paper's
 #: certainty-equivalent controller on the L2D mean (un-tuned / fine-tuned in closed loop);
-#: ``*_scenario``: the scenario-weighted controller on the L2D probabilities; ``oracle``: true w.
+#: ``*_scenario``: the scenario-weighted controller on the L2D probabilities; ``*_gated``: the same
+#: loop's forecast through a trust gate (:mod:`.gated`); ``oracle``: true w.
 METHODS: tuple[str, ...] = (
     "classic",
     "prior",
     "zero_shot",
+    "zero_shot_gated",
     "instructmpc",
+    "instructmpc_gated",
     "zero_shot_scenario",
+    "zero_shot_scenario_gated",
     "instructmpc_scenario",
+    "instructmpc_scenario_gated",
     "oracle",
 )
 NO_LM_METHODS: tuple[str, ...] = ("classic", "prior", "oracle")
-LM_METHODS: tuple[str, ...] = ("zero_shot", "zero_shot_scenario", "instructmpc", "instructmpc_scenario")
+LM_METHODS: tuple[str, ...] = tuple(m for m in METHODS if m not in NO_LM_METHODS)
 HOURS = 24
 #: Probability of each load event per day (the paper's examples; docs/energy.md).
 EVENT_PROBS: dict[str, float] = {"normal": 0.4, "deadline": 0.2, "training": 0.2, "event": 0.2}
@@ -61,6 +66,9 @@ class EnergyConfig:
             committed run's: a text forms pairs once, rounds are not validated).
         few_shot: put the family-0 few-shot examples before the query.
         model: local checkpoint path (``None``: the bundled SmolLM2-135M).
+        gate_lam0, gate_step: the gated rows' :class:`~instructmpc.TrustGate` (start value of
+            every λ in [0, 1]; ``"adaptive"`` or ``"paper"`` step); one λ per module and one for
+            the baseline (the joint is additive), learned from the mse surrogate.
     """
 
     days: int = 500
@@ -89,6 +97,8 @@ class EnergyConfig:
     validation: float | None = None
     few_shot: bool = False
     model: str | None = None
+    gate_lam0: float = 1.0
+    gate_step: str = "adaptive"
     battery: RintParams = field(default_factory=RintParams)
     pv: PvSystemConfig = field(default_factory=PvSystemConfig)
     tariff: Tariff = field(default_factory=Tariff)
@@ -111,6 +121,9 @@ class EnergyConfig:
         check_int("repeats", self.repeats, minimum=0)
         if self.validation is not None:
             check_real("validation", self.validation, minimum=0.0, maximum=0.9)
+        check_real("gate_lam0", self.gate_lam0, minimum=0.0, maximum=1.0)
+        if self.gate_step not in ("adaptive", "paper"):
+            raise InvalidArgumentError("gate_step", f"must be 'adaptive' or 'paper', got {self.gate_step!r}")
 
     def to_json(self) -> dict[str, Any]:
         """A JSON-able dict of every field (nested dataclasses as dicts)."""

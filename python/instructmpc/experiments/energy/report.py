@@ -100,6 +100,12 @@ def _pyplot() -> Any:
     return plt
 
 
+def _style(method: str) -> dict[str, Any]:
+    """A gated row is drawn dashed in the colour of the row it gates."""
+    gated = method.endswith("_gated")
+    return {"color": COLORS.get(method.removesuffix("_gated")), "ls": "--" if gated else "-"}
+
+
 def _save(fig: Any, path: Path) -> None:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=130)
@@ -115,7 +121,7 @@ def plot_daily_costs(path: Path, costs: dict[str, list[float]], rounds_at: Seque
     k = 7 if n >= 28 else 1
     for m, c in costs.items():
         y = np.convolve(c, np.ones(k) / k, mode="valid")
-        ax.plot(np.arange(len(y)) + (k - 1), y, label=f"{m} ({sum(c):.0f} CNY)", color=COLORS.get(m), lw=1.0)
+        ax.plot(np.arange(len(y)) + (k - 1), y, label=f"{m} ({sum(c):.0f} CNY)", lw=1.0, **_style(m))
     for r in rounds_at:
         ax.axvline(r - 0.5, color="k", ls=":", lw=0.5, alpha=0.5)
     ax.set_xlabel("experiment day (calendar order)" + ("; dotted: DPO rounds" if rounds_at else ""))
@@ -137,7 +143,7 @@ def plot_cumulative_savings(path: Path, costs: dict[str, list[float]], rounds_at
         if m == "classic":
             continue
         s = np.cumsum(base - np.asarray(c))
-        ax.plot(np.arange(1, len(s) + 1), s, label=f"{m}: {s[-1]:+.0f} CNY", color=COLORS.get(m), lw=1.4)
+        ax.plot(np.arange(1, len(s) + 1), s, label=f"{m}: {s[-1]:+.0f} CNY", lw=1.4, **_style(m))
     ax.axhline(0, color="k", lw=0.6)
     for r in rounds_at:
         ax.axvline(r + 0.5, color="k", ls=":", lw=0.5, alpha=0.5)

@@ -322,6 +322,12 @@ class Experiment:
         loop.end_episode()
         return res
 
+    def gated_days(self, gated: Any, day: int) -> dict[str, DayResult]:
+        """One day of each of ``gated``'s loops (a :class:`~.gated.GatedLoops`), then their states saved."""
+        out = {row: self.loop_day(loop, day, gated.controllers[row], learn=False) for row, loop in gated.loops.items()}
+        gated.save()
+        return out
+
     def lm(
         self,
         journal: Journal,
@@ -334,7 +340,9 @@ class Experiment:
         the learning loop's facts (rounds, pairs)."""
         from ...loop import InstructMPC
         from ...loop.resume import rollback
+        from .gated import GatedLoops
 
+        gates_dir = journal.path.parent / "gates"
         days = self.days
         contexts = [self.data.contexts[d].text for d in days]
         t0 = time.perf_counter()
@@ -348,6 +356,12 @@ class Experiment:
         ce, scn = self.controller("ce"), self.controller("scenario")
         zs_ce = InstructMPC(ce, joint, None, learning=False)
         zs_scn = InstructMPC(scn, joint, None, learning=False)
+        zs_gated = GatedLoops(
+            self.config,
+            joint,
+            {"zero_shot_gated": self.controller("ce"), "zero_shot_scenario_gated": self.controller("scenario")},
+            gates_dir,
+        )
         if todo:
             bar = progress(len(todo), "zero-shot scoring", show)
             uniq = list(dict.fromkeys(contexts[i] for i in todo))
@@ -361,8 +375,9 @@ class Experiment:
                 probs = joint.module_probabilities([contexts[i]])
                 r_ce = self.loop_day(zs_ce, days[i], ce, learn=False)
                 r_scn = self.loop_day(zs_scn, days[i], scn, learn=False)
+                gated = self.gated_days(zs_gated, days[i])
                 journal.append(
-                    LmDay("zero_shot", i, days[i], {"zero_shot": r_ce, "zero_shot_scenario": r_scn},
+                    LmDay("zero_shot", i, days[i], {"zero_shot": r_ce, "zero_shot_scenario": r_scn, **gated},
                           probs["weather"][0].tolist(), probs["event"][0].tolist(),
                           seconds=time.perf_counter() - ts)
                 )  # fmt: skip
@@ -380,6 +395,12 @@ class Experiment:
                 log(f"resume: {back.describe()}")
         learner = self.learning_loop(joint, run_dir, scn2)
         follower = InstructMPC(ce2, joint, None, learning=False)
+        cl_gated = GatedLoops(
+            self.config,
+            joint,
+            {"instructmpc_gated": self.controller("ce"), "instructmpc_scenario_gated": self.controller("scenario")},
+            gates_dir,
+        )
         todo = [i for i in range(len(days)) if i not in done]
         bar = progress(len(todo), "closed loop", show)
         for i in todo:
@@ -388,9 +409,10 @@ class Experiment:
             probs = joint.module_probabilities([contexts[i]])
             rounds, pairs = learner.rounds_done, learner.pairs
             r_ce = self.loop_day(follower, days[i], ce2, learn=False)
+            gated = self.gated_days(cl_gated, days[i])  # the model the learning loop starts the day with
             r_scn = self.loop_day(learner, days[i], scn2, learn=True)
             journal.append(
-                LmDay("closed_loop", i, days[i], {"instructmpc": r_ce, "instructmpc_scenario": r_scn},
+                LmDay("closed_loop", i, days[i], {"instructmpc": r_ce, "instructmpc_scenario": r_scn, **gated},
                       probs["weather"][0].tolist(), probs["event"][0].tolist(), rounds, pairs,
                       time.perf_counter() - ts)
             )  # fmt: skip
@@ -408,6 +430,7 @@ class Experiment:
             "rounds_done": learner.rounds_done,
             "pairs": {k: len(v) for k, v in learner.stored_pairs().items()},
             "episodes": learner.episodes,
+            "gates": {**zs_gated.lambdas(), **cl_gated.lambdas()},
             "joint": joint,
         }
 

@@ -14,9 +14,10 @@
 from .cli import register
 from .config import RobotExperimentConfig
 from .live import run_live
-from .runner import METHODS, CrashForTest, EpisodeResult, RobotExperiment
+from .runner import HEADS, METHODS, CrashForTest, EpisodeResult, RobotExperiment
 
 __all__ = [
+    "HEADS",
     "METHODS",
     "CrashForTest",
     "EpisodeResult",

@@ -34,8 +34,14 @@ def _run(args: argparse.Namespace) -> int:
         over["dpo_rounds"] = None if args.dpo_rounds < 0 else args.dpo_rounds
     if args.no_calibration:
         over["calibration"] = False
+    if args.full:
+        over["full"] = True
     cfg = replace(cfg, **over)
-    default = "results/robot-live" if args.live else ("results/robot-quick" if args.quick else "results/robot")
+    default = (
+        "results/robot-live"
+        if args.live
+        else ("results/robot-quick" if args.quick else ("results/robot-full" if args.full else "results/robot"))
+    )
     out = Path(args.out if args.out else default)
     if args.overwrite and args.resume:
         raise InvalidArgumentError("overwrite", "--overwrite and --resume exclude each other")
@@ -53,6 +59,8 @@ def _run(args: argparse.Namespace) -> int:
     print(f"{'method':<22}{'episodes':>9}{'mean cost':>12}{'std':>10}")
     for r in summary["summary"]:
         print(f"{r['method']:<22}{r['episodes']:>9}{r['mean_cost']:>12.2f}{r['std_cost']:>10.2f}")
+    for method, why in exp.state.get("unavailable", {}).items():
+        print(f"{method:<22} not available: {why}")
     for sset, costs in exp.state.get("perfect_reader", {}).items():
         print(f"{'perfect_reader_' + sset:<22}{len(costs):>9}{sum(costs) / len(costs):>12.2f}")
     for stage, res in exp.state["heldout"].items():
@@ -73,8 +81,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument(
         "--out",
         default=None,
-        help="output directory (default results/robot; results/robot-quick with "
-        "--quick; results/robot-live with --live)",
+        help="output directory (default results/robot; results/robot-full with --full; "
+        "results/robot-quick with --quick; results/robot-live with --live)",
+    )
+    p.add_argument(
+        "--full",
+        action="store_true",
+        help="every method: also the affine heads instructmpc_ogd and instructmpc_ogd_adaptive "
+        "(make demo runs the others)",
     )
     p.add_argument("--resume", action="store_true", help="continue a killed run in --out")
     p.add_argument("--overwrite", action="store_true", help="discard a previous run in --out and start afresh")

@@ -54,6 +54,13 @@ class RobotExperimentConfig:
         ogd_basis_episodes: historical episodes whose contexts fix the principal components and
             the gradient bound G of the head's step size (fresh seeds, before any evaluation).
         ogd_radius_scale: the head's parameter ball has radius ``ogd_radius_scale · ‖Θ_0‖``.
+        gate_lam0: start value of the trust gate's λ in the gated rows (``zero_shot_gated``,
+            ``instructmpc_gated``; :class:`~instructmpc.TrustGate`), in [0, 1].
+        gate_step: the gate's step rule, ``"adaptive"`` or ``"paper"``; ``instructmpc_ogd`` keeps
+            the paper's step and ``instructmpc_ogd_adaptive`` uses the adaptive one.
+        full: every method (``instructmpc robot --full``); ``False`` (``make demo``) leaves out the
+            affine heads (``instructmpc_ogd``, ``instructmpc_ogd_adaptive``), the rows whose
+            features, chains and regret replays cost most of the run's time besides the loop.
     """
 
     episodes: int = 20
@@ -79,6 +86,9 @@ class RobotExperimentConfig:
     ogd_components: int = 32
     ogd_basis_episodes: int = 4
     ogd_radius_scale: float = 2.0
+    gate_lam0: float = 1.0
+    gate_step: str = "adaptive"
+    full: bool = False
 
     def __post_init__(self) -> None:
         for name in (
@@ -104,6 +114,9 @@ class RobotExperimentConfig:
             check_real("validation", self.validation, minimum=0.0, maximum=0.9)
         check_real("ogd_radius_scale", self.ogd_radius_scale, minimum=1.0)  # >= 1: the ball holds Θ_0
         check_real("distractor_prob", self.distractor_prob, minimum=0.0, maximum=1.0)
+        check_real("gate_lam0", self.gate_lam0, minimum=0.0, maximum=1.0)
+        if self.gate_step not in ("adaptive", "paper"):
+            raise InvalidArgumentError("gate_step", f"must be 'adaptive' or 'paper', got {self.gate_step!r}")
 
     @classmethod
     def quick(cls, **overrides: Any) -> RobotExperimentConfig:
@@ -119,6 +132,7 @@ class RobotExperimentConfig:
             dpo=DpoSettings(max_steps=3, batch_size=4),
             ogd_components=4,
             ogd_basis_episodes=1,
+            full=True,
         )
         return replace(base, **overrides)
 

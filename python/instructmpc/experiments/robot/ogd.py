@@ -31,12 +31,40 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..._durable import atomic_savez
+from ...loop.steps_rule import StepRule
 from .runner import quadratic_cost
 
-__all__ = ["OgdSetup", "make_head", "ogd_regret", "regret_grid", "run_ogd"]
+__all__ = [
+    "ADAPTIVE",
+    "PAPER",
+    "OgdRule",
+    "OgdSetup",
+    "heads_unavailable",
+    "make_head",
+    "ogd_regret",
+    "regret_grid",
+    "run_ogd",
+]
 
 _BASIS_STREAM = 300_000  # episode seeds of the historical episodes (eval: 0.., warm-up: 100_000..)
-METHOD = "instructmpc_ogd"
+
+
+@dataclass(frozen=True)
+class OgdRule:
+    """One head row: its method name, the head's step rule and the experiment-state key."""
+
+    method: str
+    step: StepRule
+    state_key: str
+
+
+#: ``instructmpc_ogd``: Theorem 1's step ``η_τ = D/(G√(2(2k−1)(τ+1)))``.
+PAPER = OgdRule("instructmpc_ogd", "paper", "ogd")
+#: ``instructmpc_ogd_adaptive``: AdaGrad-norm on the applied gradients with ``g0 = G`` (the
+#: gradient bound measured on the historical episodes), so its first step is the paper's first
+#: step times √2 and it shrinks only as the observed gradients add up.
+ADAPTIVE = OgdRule("instructmpc_ogd_adaptive", "adaptive", "ogd_adaptive")
+METHOD = PAPER.method
 
 
 @dataclass
@@ -51,8 +79,9 @@ class OgdSetup:
     seconds: float
 
 
-def make_head(exp: Any) -> OgdSetup:
-    """Features, Θ_0, ball and G from historical episodes (module docstring)."""
+def make_head(exp: Any, rule: OgdRule = PAPER) -> OgdSetup:
+    """Features, Θ_0, ball and G from historical episodes (module docstring); the head's step rule
+    is ``rule.step``."""
     from ...l2d.features import LanguageFeatures
     from ...loop import AffineHead, OgdSettings
     from ...theory import ParameterBall, TheorySystem
@@ -77,8 +106,19 @@ def make_head(exp: Any) -> OgdSetup:
     if not saved.exists():
         G = max(float(system.gradient_bounds("tailored", ep.w, feats.features(ctx), ball).max()) for ep, ctx in basis)
         atomic_savez(saved, mean=feats.mean, basis=feats.basis, scale=np.array(feats.scale), grad_bound=np.array(G))
-    head = AffineHead(feats, exp.mpc, OgdSettings(radius=float(ball.radius), grad_bound=G))
+    head = AffineHead(feats, exp.mpc, OgdSettings(radius=float(ball.radius), grad_bound=G, step=rule.step))
     return OgdSetup(head, system, ball, G, len(set(contexts)), time.perf_counter() - t0)
+
+
+def heads_unavailable(exp: Any) -> str | None:
+    """Why the heads cannot run on ``exp``'s model (``None``: they can): their features are the
+    model's last hidden states, which a served model does not give."""
+    from ...l2d.backend import HiddenStateBackend
+
+    backend = exp.l2d("raw").backend
+    if isinstance(backend, HiddenStateBackend):
+        return None
+    return f"the backend {type(backend).__name__} gives no hidden states (the heads' features need a local model)"
 
 
 def chain(exp: Any) -> list[tuple[str, int]]:
@@ -87,23 +127,24 @@ def chain(exp: Any) -> list[tuple[str, int]]:
     return [("warmup", i) for i in range(cfg.max_warmup_episodes)] + [("eval", e) for e in range(cfg.episodes)]
 
 
-def _path(exp: Any, kind: str, e: int) -> Path:
-    return exp.episode_path(METHOD, e) if kind == "eval" else exp.episode_path(f"{METHOD}-warmup", e)
+def _path(exp: Any, kind: str, e: int, method: str = METHOD) -> Path:
+    return exp.episode_path(method, e) if kind == "eval" else exp.episode_path(f"{method}-warmup", e)
 
 
-def run_ogd(exp: Any, bar: Any) -> OgdSetup:
-    """Runs (or resumes) the head's chain of episodes; each finished episode's file holds the
-    head's state after it, so a killed run continues from the last finished episode."""
+def run_ogd(exp: Any, bar: Any, rule: OgdRule = PAPER) -> OgdSetup:
+    """Runs (or resumes) the head's chain of episodes (the head of ``rule``); each finished
+    episode's file holds the head's state after it, so a killed run continues from the last
+    finished episode."""
     from ...loop import InstructMPC
 
     cfg = exp.config
-    setup = make_head(exp)
+    setup = make_head(exp, rule)
     head = setup.head
-    st = exp.state.setdefault("ogd", {"chain_done": 0, "warmup_costs": []})
+    st = exp.state.setdefault(rule.state_key, {"chain_done": 0, "warmup_costs": []})
     items = chain(exp)
     done = int(st["chain_done"])
     if done:
-        with np.load(_path(exp, *items[done - 1]), allow_pickle=False) as z:
+        with np.load(_path(exp, *items[done - 1], rule.method), allow_pickle=False) as z:
             head.restore(z)
         bar.update(done)
     loop = InstructMPC(exp.mpc, head, None, episode_length=cfg.T)
@@ -113,7 +154,7 @@ def run_ogd(exp: Any, bar: Any) -> OgdSetup:
         ep, ctx = exp.episode(e, warmup=kind == "warmup")
         res = exp.run_episode(loop, ep, ctx)
         atomic_savez(
-            _path(exp, kind, e),
+            _path(exp, kind, e, rule.method),
             states=res.states,
             inputs=res.inputs,
             probs=res.probs,
@@ -121,15 +162,15 @@ def run_ogd(exp: Any, bar: Any) -> OgdSetup:
             **head.state(),
         )
         if kind == "eval":
-            exp.state["episodes"].setdefault(METHOD, {})[str(e)] = res.cost
+            exp.state["episodes"].setdefault(rule.method, {})[str(e)] = res.cost
         else:
             st["warmup_costs"].append(res.cost)
         st["chain_done"] = i + 1
         exp._save_state()
         bar.update(1)
     if done < len(items):
-        exp.timings["instructmpc_ogd_s"] = time.perf_counter() - t0 + setup.seconds
-        exp.timings["instructmpc_ogd_setup_s"] = setup.seconds
+        exp.timings[f"{rule.method}_s"] = time.perf_counter() - t0 + setup.seconds
+        exp.timings[f"{rule.method}_setup_s"] = setup.seconds
         st["head"] = {
             "features": head.p,
             "components": cfg.ogd_components,
@@ -143,8 +184,8 @@ def run_ogd(exp: Any, bar: Any) -> OgdSetup:
         }
     if "regret" not in st:
         t1 = time.perf_counter()
-        st["regret"] = ogd_regret(exp, setup)
-        exp.timings["ogd_regret_s"] = time.perf_counter() - t1
+        st["regret"] = ogd_regret(exp, setup, rule)
+        exp.timings["ogd_regret_s" if rule == PAPER else f"{rule.state_key}_regret_s"] = time.perf_counter() - t1
     exp._save_state()
     return setup
 
@@ -155,10 +196,12 @@ def regret_grid(total: int) -> list[int]:
     return [*grid, total]
 
 
-def ogd_regret(exp: Any, setup: OgdSetup) -> dict[str, Any]:
+def ogd_regret(exp: Any, setup: OgdSetup, rule: OgdRule = PAPER) -> dict[str, Any]:
     """Replays the head's chain through the theory code (module docstring); returns the rows
-    of ``ogd_regret.csv`` and the checks."""
-    from ...theory import hindsight_theta
+    of ``ogd_regret.csv`` (column ``step``: the rule) and the checks. The paper rule's bound is
+    Theorem 1's with the steps used; the adaptive rule's is
+    :func:`~instructmpc.theory.adaptive_regret_bound` on the gradients at the points played."""
+    from ...theory import adaptive_regret_bound, hindsight_theta
     from ...theory.bounds import theorem1_bound_with_rates
     from ...theory.chained import (
         gradient_bounds_chained,
@@ -172,7 +215,7 @@ def ogd_regret(exp: Any, setup: OgdSetup) -> dict[str, Any]:
     w_list, phi_list, wh_list, costs = [], [], [], []
     for kind, e in chain(exp):
         ep, ctx = exp.episode(e, warmup=kind == "warmup")
-        with np.load(_path(exp, kind, e), allow_pickle=False) as z:
+        with np.load(_path(exp, kind, e, rule.method), allow_pickle=False) as z:
             wh_list.append(np.array(z["w_hat"]))
             S, U = np.array(z["states"]), np.array(z["inputs"])
         w_list.append(ep.w)
@@ -184,45 +227,72 @@ def ogd_regret(exp: Any, setup: OgdSetup) -> dict[str, Any]:
     starts = np.concatenate([[0], np.cumsum(lengths)])
     gap = [float(terms[a:b].sum()) for a, b in itertools.pairwise(starts)]
     identity_err = max(abs(g - c) / max(abs(c), 1e-12) for g, c in zip(gap, costs, strict=True))
-    # the loop's predictions are the Rust chained online loop's on the same data
-    replay = system.online(
-        "tailored", W, PHI, ball, setup.grad_bound_history, theta0=head.theta0, episode_lengths=lengths
-    )
-    h_left = np.concatenate([np.minimum(cfg.horizon, n - np.arange(n)) for n in lengths])
-    mask = np.arange(cfg.horizon)[None, :] < h_left[:, None]
-    rw = np.asarray(replay.w_hat).reshape(WH.shape)
-    replay_err = float(np.abs((rw - WH) * mask[:, :, None]).max())
     G_t = gradient_bounds_chained(system, "tailored", W, PHI, lengths, ball)
     LD_t = loss_discrepancies_chained(system, "tailored", W, PHI, lengths, ball)
     total = int(starts[-1])
-    eta = np.array([head.learning_rate(t) for t in range(total)])
+    checks: dict[str, Any] = {}
+    if rule == PAPER:
+        # the loop's predictions are the Rust chained online loop's on the same data
+        replay = system.online(
+            "tailored", W, PHI, ball, setup.grad_bound_history, theta0=head.theta0, episode_lengths=lengths
+        )
+        h_left = np.concatenate([np.minimum(cfg.horizon, n - np.arange(n)) for n in lengths])
+        mask = np.arange(cfg.horizon)[None, :] < h_left[:, None]
+        rw = np.asarray(replay.w_hat).reshape(WH.shape)
+        checks["replay_max_abs_err"] = float(np.abs((rw - WH) * mask[:, :, None]).max())
+        checks["mean_norm_grad_over_G"] = float(np.nanmean(np.asarray(replay.grad_norms)) / setup.grad_bound_history)
+        eta = np.array([head.learning_rate(t) for t in range(total)])
+    else:
+        played = played_gradient_norms(head, W, PHI, WH, lengths)
+        g0 = float(head.settings.g0 if head.settings.g0 is not None else setup.grad_bound_history)
+        # the gradients the head applied (all but the chain's last k − 1) against its accumulator
+        acc = float(np.sum(played[: total - (cfg.horizon - 1)] ** 2))
+        checks["adaptive_accumulator_rel_err"] = abs(acc - head._step.acc) / max(head._step.acc, 1e-300)
+        checks["mean_norm_grad_over_G"] = float(played.mean() / setup.grad_bound_history)
+        checks["g0"] = g0
     rows = []
     for T in regret_grid(total):
         quad = regret_quadratic_chained(system, W, PHI, lengths, upto=T)
         best = hindsight_theta(quad, ball)
         realised = float(terms[:T].sum())
         G = float(G_t[:T].max())
-        b = theorem1_bound_with_rates(eta[:T], cfg.horizon, ball.diameter, G, LD_t[:T])
+        if rule == PAPER:
+            b = theorem1_bound_with_rates(eta[:T], cfg.horizon, ball.diameter, G, LD_t[:T])
+            parts = (b.distance_term, b.step_term, b.discrepancy_term, b.delay_term, b.total)
+        else:
+            a = adaptive_regret_bound(ball.diameter, played[:T], cfg.horizon, g0, LD_t[:T])
+            parts = (a.distance_term, a.step_term, a.discrepancy_term, a.drift_term + a.pending_term, a.total)
         episode = int(np.searchsorted(starts, T - 1, side="right") - 1)
         rows.append(
             {
+                "step": rule.step,
                 "episode": episode,
                 "T": T,
                 "regret": realised - best.value,
-                "bound": b.total,
+                "bound": parts[4],
                 "realised_gap": realised,
                 "hindsight_gap": best.value,
                 "G": G,
                 "D": ball.diameter,
                 "ld_sum": float(LD_t[:T].sum()),
-                "distance_term": b.distance_term,
-                "step_term": b.step_term,
-                "discrepancy_term": b.discrepancy_term,
-                "delay_term": b.delay_term,
+                "distance_term": parts[0],
+                "step_term": parts[1],
+                "discrepancy_term": parts[2],
+                "delay_term": parts[3],
                 "hindsight_active": bool(best.active),
                 "hindsight_kkt_residual": best.kkt_residual,
             }
         )
+    out: dict[str, Any] = {
+        "rows": rows,
+        "identity_max_rel_err": identity_err,
+        **checks,
+        "grad_bound_history": setup.grad_bound_history,
+        "grad_bound_run": float(G_t.max()),
+        "theta_final_distance_from_theta0": float(np.linalg.norm(head.theta - head.theta0)),
+    }
+    if rule != PAPER:
+        return out
     # references on the evaluation episodes: the fixed heads Θ_0 (the paper's L2D: must equal
     # zero_shot_calibrated) and Θ* (best fixed head in hindsight over the whole chain)
     theta_star = np.asarray(best.theta).reshape(head.shape)
@@ -235,16 +305,24 @@ def ogd_regret(exp: Any, setup: OgdSetup) -> dict[str, Any]:
             w_hat = system.model.predict(PHI[lo:hi], th)
             ref[name].append(float(exp.mpc.rollout(exp.env.x0(), W[lo:hi], w_hat).total_cost))
     ref.update(_perfect_features_reference(exp, setup, W, PHI, lengths))
-    return {
-        "rows": rows,
-        "fixed_head_eval_costs": ref,
-        "identity_max_rel_err": identity_err,
-        "replay_max_abs_err": replay_err,
-        "grad_bound_history": setup.grad_bound_history,
-        "grad_bound_run": float(G_t.max()),
-        "mean_norm_grad_over_G": float(np.nanmean(np.asarray(replay.grad_norms)) / setup.grad_bound_history),
-        "theta_final_distance_from_theta0": float(np.linalg.norm(head.theta - head.theta0)),
-    }
+    return {**out, "fixed_head_eval_costs": ref}
+
+
+def played_gradient_norms(
+    head: Any, W: NDArray[np.float64], PHI: NDArray[np.float64], WH: NDArray[np.float64], lengths: list[int]
+) -> NDArray[np.float64]:
+    """``‖∇_Θ L_t(Θ_t)‖ = ‖φ_t‖ ‖∇_ŵ L_t(ŵ_t)‖`` (S,) at the predictions the head played
+    (``WH`` (S, k, n)), each window cut at its episode's end as the head cuts it: the gradients
+    the adaptive bound is stated in."""
+    out = np.zeros(len(W))
+    start = 0
+    for n in lengths:
+        for t in range(start, start + n):
+            h = min(head.k, start + n - t)
+            _, g_w = head.core.loss_grad_prediction(head.settings.loss, W[t : t + h], WH[t, :h])
+            out[t] = float(np.linalg.norm(PHI[t]) * np.linalg.norm(g_w))
+        start += n
+    return out
 
 
 #: step-size multiples of the paper's η measured beside it (outside the paper's choice; Theorem 1's

@@ -11,7 +11,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..._durable import atomic_write, atomic_write_text
-from .runner import METHODS
 
 __all__ = ["plot", "write_outputs"]
 
@@ -30,7 +29,7 @@ def write_outputs(exp: Any) -> dict[str, Any]:
     ``run_info.json`` and ``trajectories.png`` in ``exp.out``; returns the summary."""
     cfg = exp.config
     rows = []
-    for m in METHODS:
+    for m in exp.methods:
         c = exp.costs(m)
         rows.append(
             {
@@ -44,9 +43,9 @@ def write_outputs(exp: Any) -> dict[str, Any]:
         [r["method"], r["episodes"], r["mean_cost"], r["std_cost"]] for r in rows
     ]
     atomic_write_text(exp.out / "summary.csv", _csv(table))
-    eps: list[list[Any]] = [["episode", "seed", *METHODS]]
+    eps: list[list[Any]] = [["episode", "seed", *exp.methods]]
     for e in range(cfg.episodes):
-        eps.append([e, cfg.seed, *[exp.state["episodes"].get(m, {}).get(str(e)) for m in METHODS]])
+        eps.append([e, cfg.seed, *[exp.state["episodes"].get(m, {}).get(str(e)) for m in exp.methods]])
     atomic_write_text(exp.out / "episodes.csv", _csv(eps))
     keys = [
         "contexts",
@@ -103,11 +102,11 @@ def write_outputs(exp: Any) -> dict[str, Any]:
     atomic_write_text(exp.out / "rounds.csv", _csv(rr))
     ogd = exp.state.get("ogd", {})
     regret = ogd.get("regret")
+    adaptive = exp.state.get("ogd_adaptive", {})
+    regret_rows = [r for st in (ogd, adaptive) for r in st.get("regret", {}).get("rows", [])]
     if regret is not None:
-        cols = list(regret["rows"][0])
-        atomic_write_text(
-            exp.out / "ogd_regret.csv", _csv([cols] + [[_num(r[c]) for c in cols] for r in regret["rows"]])
-        )
+        cols = list(regret_rows[0])
+        atomic_write_text(exp.out / "ogd_regret.csv", _csv([cols] + [[_num(r[c]) for c in cols] for r in regret_rows]))
         fixed: list[list[Any]] = [["head", "episodes", "mean_cost", "std_cost"]]
         for name, costs in regret["fixed_head_eval_costs"].items():
             c = np.array(costs)
@@ -118,12 +117,10 @@ def write_outputs(exp: Any) -> dict[str, Any]:
         "warmup_episodes": exp.state.get("warmup_done", 0),
         "warmup_costs": exp.state.get("warmup_costs", []),
         "pairs_in_store": loop.pairs if loop is not None else 0,
-        "ogd": {k: v for k, v in ogd.items() if k != "regret"}
-        | (
-            {"checks": {k: v for k, v in regret.items() if k not in ("rows", "fixed_head_eval_costs")}}
-            if regret
-            else {}
-        ),
+        "ogd": _head_info(ogd),
+        "ogd_adaptive": _head_info(adaptive),
+        "gates": {m: exp.state[m] for m in ("zero_shot_gated", "instructmpc_gated") if m in exp.state},
+        "unavailable": exp.state.get("unavailable", {}),
         "timings": exp.timings,
         "l2d_stats": {name: _stats(l2d) for name, l2d in exp._l2d.items()},
         "config": cfg.to_json(),
@@ -132,10 +129,17 @@ def write_outputs(exp: Any) -> dict[str, Any]:
     try:
         plot(exp)
         if regret is not None:
-            plot_regret(exp, regret["rows"])
+            plot_regret(exp, regret_rows)
     except ImportError as exc:  # matplotlib missing: outputs without the figure
         warnings.warn(f"no plot: {exc}", stacklevel=2)
     return {"summary": rows, **extra}
+
+
+def _head_info(st: dict[str, Any]) -> dict[str, Any]:
+    """A head's state for ``run_info.json``: everything but the regret rows, its checks apart."""
+    regret = st.get("regret")
+    checks = {k: v for k, v in (regret or {}).items() if k not in ("rows", "fixed_head_eval_costs")}
+    return {k: v for k, v in st.items() if k != "regret"} | ({"checks": checks} if regret else {})
 
 
 def _num(v: Any) -> Any:
@@ -152,16 +156,22 @@ def plot_regret(exp: Any, rows: list[dict[str, Any]]) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    T = np.array([r["T"] for r in rows], dtype=float)
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
-    ax.loglog(T, [r["bound"] for r in rows], "k-o", ms=3, label="Theorem 1 bound (measured D, G, LD)")
-    reg = np.array([r["regret"] for r in rows])
-    ax.loglog(T[reg > 0], reg[reg > 0], "-o", color="tab:cyan", ms=3, label="regret vs best fixed head")
-    ax.loglog(T, [r["realised_gap"] for r in rows], ":", color="tab:cyan", label="cost gap to J* (online head)")
-    ax.loglog(T, [r["hindsight_gap"] for r in rows], ":", color="grey", label="cost gap to J* (best fixed head)")
+    for step, color in (("paper", "tab:cyan"), ("adaptive", "tab:orange")):
+        sel = [r for r in rows if r.get("step", "paper") == step]
+        if not sel:
+            continue
+        T = np.array([r["T"] for r in sel], dtype=float)
+        ax.loglog(T, [r["bound"] for r in sel], "-", color=color, lw=0.8, label=f"bound, {step} step")
+        reg = np.array([r["regret"] for r in sel])
+        ax.loglog(T[reg > 0], reg[reg > 0], "-o", color=color, ms=3, label=f"regret vs best fixed head, {step} step")
+        ax.loglog(T, [r["realised_gap"] for r in sel], ":", color=color, label=f"cost gap to J*, {step} step")
+    paper = [r for r in rows if r.get("step", "paper") == "paper"]
+    best = [r["hindsight_gap"] for r in paper]
+    ax.loglog([r["T"] for r in paper], best, ":", color="grey", label="cost gap to J* (best fixed head)")
     ax.set_xlabel("T (steps, episodes chained)")
     ax.set_ylabel("cost")
-    ax.set_title("instructmpc_ogd: regret and Theorem 1's bound")
+    ax.set_title("affine heads: regret and its bound (measured D, G, LD)")
     ax.legend(fontsize=8)
     fig.tight_layout()
     path = atomic_write(exp.out / "ogd_regret.png", lambda fh: fig.savefig(fh, format="png", dpi=110))
@@ -196,7 +206,7 @@ def plot(exp: Any) -> Path:
     zoom_pts: list[NDArray[np.float64]] = []
     gust0 = [g for g in exp.env.gust_steps if g < cfg.T]
     zoom_lo, zoom_hi = (max(0, gust0[0] - 3), min(cfg.T, gust0[min(4, len(gust0) - 1)] + 8)) if gust0 else (0, cfg.T)
-    for m in METHODS:
+    for m in colors:  # the gated and adaptive rows are in the tables, not in this figure
         eps = [e for e in range(cfg.episodes) if exp.episode_path(m, e).exists()]
         if not eps:
             continue

@@ -6,13 +6,21 @@ Methods (``summary.csv``):
 - ``classic``: MPC with ŵ = 0 (LQR);
 - ``zero_shot``: the paper's template, un-tuned bundled model, no calibration;
 - ``zero_shot_calibrated``: the same with contextual calibration (no labels, no training);
+- ``zero_shot_gated``: the trust gate (``im.TrustGate``) on the calibrated zero-shot reader,
+  learning λ through the warm-up and the evaluation episodes (:mod:`.gated`);
 - ``instructmpc``: Algorithm 1 (``im.InstructMPC``, inline DPO rounds every ``threshold`` new
   pairs): warm-up episodes of fresh seeds, then the evaluation episodes, still learning;
-- ``instructmpc_ogd``: the provable learner (``im.AffineHead``): frozen features of the bundled
-  model (its scenario probabilities and principal components of its last hidden state), an affine
-  head started at the paper's L2D and trained online with the tailored loss and Theorem 1's
-  delayed projected step, through the same warm-up and evaluation episodes (:mod:`.ogd`; its
-  regret against the best fixed head in hindsight and Theorem 1's bound: ``ogd_regret.csv``);
+- ``instructmpc_gated``: the gate on ``instructmpc``'s L2D, a shadow loop on the same model as
+  the rounds tune it (:mod:`.gated`);
+- ``instructmpc_ogd`` (``full=True`` only): the provable learner (``im.AffineHead``): frozen
+  features of the bundled model (its scenario probabilities and principal components of its last
+  hidden state), an affine head started at the paper's L2D and trained online with the tailored
+  loss and Theorem 1's delayed projected step, through the same warm-up and evaluation episodes
+  (:mod:`.ogd`; its regret against the best fixed head in hindsight and Theorem 1's bound:
+  ``ogd_regret.csv``);
+- ``instructmpc_ogd_adaptive`` (``full=True`` only): the same head with the adaptive step
+  (AdaGrad-norm, ``g0 = G``) and the adaptive rule's regret bound (``ogd_regret.csv``,
+  ``step = adaptive``);
 - ``oracle``: MPC with the true disturbances as predictions (horizon k).
 
 References (``perfect_reader.csv``): the perfect reader (the true scenario of each context with
@@ -43,22 +51,27 @@ from ..._core import LqMpc
 from ..._durable import atomic_savez, atomic_write_text
 from ...control import perfect_predictions, zero_predictions
 from ...l2d.errors import InvalidArgumentError
-from ..compat import with_added_fields
+from ..compat import ROBOT_ADDED_FIELDS, with_added_fields
 from ..progress import progress
 from . import application as R
 from . import scenarios as F
 from .config import CALIBRATION_CONTEXTS, RobotExperimentConfig
 
-__all__ = ["METHODS", "CrashForTest", "EpisodeResult", "RobotExperiment"]
+__all__ = ["HEADS", "METHODS", "CrashForTest", "EpisodeResult", "RobotExperiment"]
 
 METHODS: tuple[str, ...] = (
     "classic",
     "zero_shot",
     "zero_shot_calibrated",
+    "zero_shot_gated",
     "instructmpc",
+    "instructmpc_gated",
     "instructmpc_ogd",
+    "instructmpc_ogd_adaptive",
     "oracle",
 )
+#: The methods only ``full=True`` runs (``instructmpc robot --full``).
+HEADS: tuple[str, ...] = ("instructmpc_ogd", "instructmpc_ogd_adaptive")
 _STATE = "state.json"
 
 
@@ -80,6 +93,7 @@ class EpisodeResult:
     probs: NDArray[np.float64]
     pairs_added: int = 0
     w_hat: NDArray[np.float64] | None = None  # (T, k, n) the forecasts' means used (zero-padded)
+    shadow: EpisodeResult | None = None  # the shadow loop's episode (run_episode(shadow=...))
 
 
 class CrashForTest(RuntimeError):
@@ -114,7 +128,7 @@ class RobotExperiment:
                 )
             saved = json.loads(state_path.read_text())
             if "config" in saved:  # a run made before a field existed: the value it used
-                saved["config"] = with_added_fields(saved["config"])
+                saved["config"] = with_added_fields(saved["config"], ROBOT_ADDED_FIELDS)
             if saved.get("config") != config.to_json():
                 raise InvalidArgumentError("config", "--resume with a different configuration than the saved run")
             self.state = saved
@@ -230,11 +244,15 @@ class RobotExperiment:
         contexts: Sequence[str] | Callable[[int], str],
         *,
         on_step: Callable[[int, Any, float], None] | None = None,
+        shadow: Any = None,
     ) -> EpisodeResult:
         """One episode on a closed loop: ``u = loop.act(x, c_t)``, the plant step, ``loop.observe(w_t)``.
 
         ``contexts`` is a list (scripted feed, prefetched in batches) or a function ``t -> context``
-        (live feed)."""
+        (live feed). ``shadow``: a second loop on the same L2D (e.g. gated, not learning) run on
+        its own copy of the plant with the same contexts and disturbances, acting right after
+        ``loop`` (so it reads the probabilities ``loop`` just scored from the L2D's cache); its
+        episode is the result's ``shadow``."""
         env = self.env
         scripted = not callable(contexts)
         if scripted:
@@ -243,6 +261,8 @@ class RobotExperiment:
         states, inputs, probs = [x.copy()], [], []
         w_hat = np.zeros((env.T, self.config.horizon, 4))
         added = 0
+        xs = x.copy()
+        s_states, s_inputs, s_probs, s_w_hat = [xs.copy()], [], [], np.zeros_like(w_hat)
         for t in range(env.T):
             c = contexts[t] if scripted else contexts(t)  # type: ignore[index, operator]
             rounds = loop.rounds_done
@@ -253,6 +273,14 @@ class RobotExperiment:
             x = env.step(x, u, ep.w[t])
             states.append(x.copy())
             inputs.append(u)
+            if shadow is not None:
+                us = shadow.act(xs, c)
+                s_probs.append(shadow.last_forecast.probabilities)
+                s_w_hat[t, : len(shadow.last_forecast.mean)] = shadow.last_forecast.mean
+                xs = env.step(xs, us, ep.w[t])
+                s_states.append(xs.copy())
+                s_inputs.append(us)
+                shadow.observe(ep.w[t])
             n = loop.observe(ep.w[t])
             if on_step is not None:
                 on_step(t, loop.last_forecast, float(np.linalg.norm(x[:2])))
@@ -268,7 +296,13 @@ class RobotExperiment:
         if loop.rounds_done and self.on_pairs_appended is not None and added:
             self.on_pairs_appended(loop.pairs)
         S, U = np.array(states), np.array(inputs)
-        return EpisodeResult(quadratic_cost(S, U, env.Q, env.R, self.mpc.P), S, U, np.array(probs), added, w_hat)
+        res = EpisodeResult(quadratic_cost(S, U, env.Q, env.R, self.mpc.P), S, U, np.array(probs), added, w_hat)
+        if shadow is not None:
+            shadow.end_episode()
+            SS, SU = np.array(s_states), np.array(s_inputs)
+            cost = quadratic_cost(SS, SU, env.Q, env.R, self.mpc.P)
+            res.shadow = EpisodeResult(cost, SS, SU, np.array(s_probs), w_hat=s_w_hat)
+        return res
 
     def _after_round(self, loop: Any) -> None:
         r = loop.rounds[-1]
@@ -368,31 +402,13 @@ class RobotExperiment:
             F.STRENGTHS
         ) + F.STRENGTHS.index(st)
 
-    # -- perfect readers --------------------------------------------------------------------
+    # -- perfect readers ---------------------------------------------------------------------
     def perfect_reader_costs(self, scenario_set: str) -> list[float]:
         """The evaluation episodes' costs with the perfect reader on ``scenario_set``, through
-        the same loop (``learning=False``)."""
-        from ...l2d.reference import PerfectReader
-        from ...loop import InstructMPC, JointL2D
+        the same loop (``learning=False``; :func:`.perfect_reader.perfect_reader_costs`)."""
+        from .perfect_reader import perfect_reader_costs
 
-        costs = []
-        for e in range(self.config.episodes):
-            ep, ctx = self.episode(e)
-            truth = self.truth(ep, scenario_set)
-            table: dict[str, dict[str, str]] = {}
-            reader = PerfectReader(table)
-            l2d = self.make_l2d(calibrated=False, backend=reader, scenario_set=scenario_set)
-            mods = list(l2d.modules.values()) if isinstance(l2d, JointL2D) else [l2d]
-            for i, m in enumerate(mods):
-                tab = table.setdefault(m.prefix, {})
-                for t, c in enumerate(ctx):
-                    prev = tab.setdefault(m.suffix(c), m.candidate(truth[t][i]))
-                    if prev != m.candidate(truth[t][i]) and truth[t][0] != R.CALM:
-                        raise InvalidArgumentError("contexts", f"one context states two scenarios: {c!r}")
-            reader.truth = table
-            loop = InstructMPC(self.mpc, l2d, None, learning=False, episode_length=self.config.T)
-            costs.append(self.run_episode(loop, ep, ctx).cost)
-        return costs
+        return perfect_reader_costs(self, scenario_set)
 
     # -- the whole experiment ---------------------------------------------------------------
     def run(self) -> dict[str, Any]:
@@ -402,7 +418,10 @@ class RobotExperiment:
 
         cfg = self.config
         t_start = time.perf_counter()
-        bar = progress(4 * cfg.episodes + 2 * cfg.max_warmup_episodes, "robot (L2D episodes)", self.progress)
+        chains = 4 if cfg.full else 2
+        bar = progress(
+            (2 + chains) * cfg.episodes + chains * cfg.max_warmup_episodes, "robot (L2D episodes)", self.progress
+        )
         try:
             for method in ("classic", "oracle"):
                 for e in range(cfg.episodes):
@@ -422,15 +441,27 @@ class RobotExperiment:
                 self.timings.setdefault(f"{method}_s", time.perf_counter() - t0)
                 self.heldout(f"before_dpo_{name}", self.l2d(name))
             # before the DPO loop: the head's features come from the base model, which DPO tunes
-            from .ogd import run_ogd
+            from .gated import LOOP_GATED, GatedShadow, run_zero_shot_gated
+            from .ogd import ADAPTIVE, heads_unavailable, run_ogd
 
-            run_ogd(self, bar)
+            unavailable = heads_unavailable(self) if cfg.full else None
+            if cfg.full and unavailable is None:
+                run_ogd(self, bar)
+                run_ogd(self, bar, ADAPTIVE)
+            elif unavailable is not None:
+                self.state["unavailable"] = dict.fromkeys(HEADS, unavailable)
+                self.log(f"[robot] {', '.join(HEADS)}: not available: {unavailable}")
+                bar.update(2 * (cfg.episodes + cfg.max_warmup_episodes))
+            run_zero_shot_gated(self, bar)  # after the heads: their chain scored its contexts
             loop = self.loop
+            shadow = GatedShadow(self, LOOP_GATED, loop.l2d)
             t0 = time.perf_counter()
             warm = self.state.setdefault("warmup_done", 0)
             while warm < cfg.max_warmup_episodes:
                 ep, ctx = self.episode(warm, warmup=True)
-                res = self.run_episode(loop, ep, ctx)
+                res = self.run_episode(loop, ep, ctx, shadow=shadow.loop)
+                assert res.shadow is not None
+                shadow.finished("warmup", warm, res.shadow)
                 warm += 1
                 self.state["warmup_done"] = warm
                 self.state.setdefault("warmup_costs", []).append(res.cost)
@@ -438,9 +469,12 @@ class RobotExperiment:
                 bar.update(1)
                 bar.set_postfix(pairs=loop.pairs, rounds=loop.rounds_done)
             for e in range(cfg.episodes):
-                if not self._done("instructmpc", e):
+                if not (self._done("instructmpc", e) and self._done(LOOP_GATED, e)):
                     ep, ctx = self.episode(e)
-                    self._record("instructmpc", e, self.run_episode(loop, ep, ctx))
+                    res = self.run_episode(loop, ep, ctx, shadow=shadow.loop)
+                    assert res.shadow is not None
+                    shadow.finished("eval", e, res.shadow)
+                    self._record("instructmpc", e, res)
                 bar.update(1)
                 bar.set_postfix(pairs=loop.pairs, rounds=loop.rounds_done)
             self.timings.setdefault("instructmpc_s", time.perf_counter() - t0)
@@ -450,6 +484,13 @@ class RobotExperiment:
         self.timings["total_s_this_invocation"] = time.perf_counter() - t_start
         self._save_state()
         return write_outputs(self)
+
+    @property
+    def methods(self) -> tuple[str, ...]:
+        """The methods this configuration runs, in :data:`METHODS` order (without those that were
+        not available: ``state["unavailable"]``, method → reason)."""
+        skip = set(() if self.config.full else HEADS) | set(self.state.get("unavailable", {}))
+        return tuple(m for m in METHODS if m not in skip)
 
     def costs(self, method: str) -> NDArray[np.float64]:
         """The finished evaluation episodes' costs of ``method``, in episode order."""
