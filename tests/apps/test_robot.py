@@ -176,7 +176,7 @@ def test_balanced_pair_selection_gives_every_chosen_class_an_equal_share() -> No
 @pytest.mark.model
 @pytest.mark.slow
 def test_crash_and_resume_keep_every_pair_and_adapter(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from instructmpc.experiments.robot import METHODS, CrashForTest, RobotExperiment, RobotExperimentConfig
+    from instructmpc.experiments.robot import HEADS, METHODS, CrashForTest, RobotExperiment, RobotExperimentConfig
     from instructmpc.finetune import PreferenceStore
 
     cfg = replace(RobotExperimentConfig.quick(), threshold=12, dpo_rounds=2, max_warmup_episodes=2)
@@ -208,11 +208,11 @@ def test_crash_and_resume_keep_every_pair_and_adapter(tmp_path) -> None:  # type
     assert cfg.threshold <= rounds[0]["pairs_in_store"] and 2 * cfg.threshold <= rounds[1]["pairs_in_store"]
     with open(out / "summary.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
-    assert [r["method"] for r in rows] == list(METHODS)
+    assert [r["method"] for r in rows] == [m for m in METHODS if m not in HEADS]  # quick: not full
     assert list(rows[0]) == ["method", "episodes", "mean_cost", "std_cost"]
     assert all(int(r["episodes"]) == cfg.episodes for r in rows)
     assert (out / "trajectories.png").stat().st_size > 10_000
-    assert {r["method"] for r in summary["summary"]} == set(METHODS)
+    assert {r["method"] for r in summary["summary"]} == set(METHODS) - set(HEADS)
     costs = {r["method"]: float(r["mean_cost"]) for r in rows}
     assert costs["oracle"] < costs["classic"]
     with open(out / "rounds.csv", newline="") as fh:
@@ -248,7 +248,7 @@ def test_sigkill_mid_run_then_resume_loses_no_pair(tmp_path) -> None:  # type: i
     cmd = [sys.executable, "-m", "instructmpc", "robot", "--quick", "--no-progress", "--out", str(out)]
     env = {**os.environ, "INSTRUCTMPC_TORCH_THREADS": "1"}
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 300
+    deadline = time.monotonic() + 600  # a loaded machine: the loop starts after the zero-shot rows
 
     def stored() -> int:
         return sum(p.read_text().count("\n") for p in run.glob("pairs*.jsonl"))

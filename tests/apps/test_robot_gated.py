@@ -15,10 +15,10 @@ from instructmpc.errors import InvalidArgumentError
 
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory):  # type: ignore[no-untyped-def]
-    """The quick experiment (every method: quick runs are full), run once."""
+    """The quick experiment with every method (``full=True``), run once."""
     from instructmpc.experiments.robot import RobotExperiment, RobotExperimentConfig
 
-    cfg = RobotExperimentConfig.quick()
+    cfg = RobotExperimentConfig.quick(full=True)
     exp = RobotExperiment(cfg, tmp_path_factory.mktemp("robot-gated"), progress=False, log=lambda m: None)
     summary = exp.run()
     return exp, summary
@@ -110,7 +110,7 @@ def test_demo_config_leaves_out_the_heads_and_bad_gate_settings_are_typed_errors
     from instructmpc.experiments.robot import HEADS, METHODS, RobotExperiment, RobotExperimentConfig
 
     cfg = RobotExperimentConfig()
-    assert not cfg.full and RobotExperimentConfig.quick().full
+    assert not cfg.full and not RobotExperimentConfig.quick().full
     exp = RobotExperiment(cfg, tmp_path, progress=False)
     assert exp.methods == tuple(m for m in METHODS if m not in HEADS)
     assert set(HEADS) == {"instructmpc_ogd", "instructmpc_ogd_adaptive"}

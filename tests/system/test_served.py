@@ -455,3 +455,28 @@ def test_the_loop_fine_tunes_a_served_l2d_through_a_local_copy(tmp_path) -> None
         probe = ["Log 99: a push hits the cart now.", "Log 98: all quiet."]
         tuned_local = LanguageToDistribution(scen, "Forecast of the force on a cart", model=local)
         np.testing.assert_allclose(served.probabilities(probe), tuned_local.probabilities(probe), atol=5e-3)
+
+
+@pytest.mark.server
+@pytest.mark.model
+@pytest.mark.slow
+def test_quick_robot_experiment_runs_on_a_served_model(server, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """`instructmpc robot --quick --full --model URL` against the real server: every row that needs only
+    probabilities runs (its DPO round trains a local copy), the affine heads, whose features are
+    hidden states a server does not give, are reported unavailable with the reason."""
+    import csv
+    import json
+
+    from instructmpc.cli import main
+    from instructmpc.experiments.robot import HEADS, METHODS
+
+    out = tmp_path / "robot"
+    assert main(["robot", "--quick", "--full", "--quiet", "--model", server.url, "--out", str(out)]) == 0
+    with open(out / "summary.csv", newline="") as fh:
+        rows = {r["method"]: r for r in csv.DictReader(fh)}
+    assert list(rows) == [m for m in METHODS if m not in HEADS]
+    assert all(int(r["episodes"]) == 2 and np.isfinite(float(r["mean_cost"])) for r in rows.values())
+    info = json.loads((out / "run_info.json").read_text())
+    assert set(info["unavailable"]) == set(HEADS)
+    assert all("ServedBackend gives no hidden states" in why for why in info["unavailable"].values())
+    assert len(info["rounds"]) == 1  # the round trained the local copy

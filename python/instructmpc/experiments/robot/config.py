@@ -132,7 +132,6 @@ class RobotExperimentConfig:
             dpo=DpoSettings(max_steps=3, batch_size=4),
             ogd_components=4,
             ogd_basis_episodes=1,
-            full=True,
         )
         return replace(base, **overrides)
 
