@@ -1,7 +1,7 @@
 """Command line: ``instructmpc <command>`` (also ``python -m instructmpc``).
 
 Commands: ``costs`` (the control core's cost table on the robot plant), and, from
-``instructmpc.experiments``, ``robot``, ``energy`` and ``regret``. Each experiment module
+``instructmpc.experiments``, ``robot``, ``energy``, ``regret`` and ``robustness``. Each experiment module
 exposes ``register(subparsers)``, which adds its parser and sets ``func``; heavy imports
 happen inside the commands, so ``--help`` is instant.
 """
@@ -17,7 +17,7 @@ from .experiments import costs
 
 __all__ = ["build_parser", "main"]
 
-_EXPERIMENTS = ("robot", "energy", "theory")
+_EXPERIMENTS = ("robot", "energy", "theory", "robustness")
 
 
 def build_parser() -> argparse.ArgumentParser:
