@@ -197,6 +197,7 @@ def _lqr_cost(env: Any, w: np.ndarray) -> float:
 
 
 @pytest.mark.model
+@pytest.mark.slow  # the quick run behind them takes 1-2 min on a shared machine
 def test_the_robot_rows_equal_direct_rollouts(quick_run: Any, bundled_backend: Any) -> None:
     from instructmpc import LqMpc
     from instructmpc.experiments.robustness.robot_run import robot_experiment
@@ -217,7 +218,8 @@ def test_the_robot_rows_equal_direct_rollouts(quick_run: Any, bundled_backend: A
             for t in range(env.T):  # no forecast past the episode's end
                 w_hat[t, max(0, env.T - t) :] = 0.0
             direct = mpc.rollout(env.x0(), ep.w, w_hat).total_cost
-            assert r.costs["ungated"][e] == pytest.approx(direct, rel=1e-8)
+            # a fresh reader scores the texts in other batches: float32 padding moves p by ~1e-7
+            assert r.costs["ungated"][e] == pytest.approx(direct, rel=1e-5)
         assert 0.0 <= r.lam_after_warmup <= 1.0 and 0.0 <= r.lam_end <= 1.0 and r.gate_updates > 0
     for case in ("wrong", "hostile"):  # texts that mislead: the gate learns to distrust them
         r = res[("robot", case)]
@@ -228,6 +230,7 @@ def test_the_robot_rows_equal_direct_rollouts(quick_run: Any, bundled_backend: A
 
 
 @pytest.mark.model
+@pytest.mark.slow  # the quick run behind them takes 1-2 min on a shared machine
 def test_the_energy_rows_equal_the_committed_energy_run(quick_run: Any) -> None:
     """The same days, texts, reader and controller as the energy experiment's ``classic`` and
     ``zero_shot`` rows: the good case's classic and un-gated costs are those of
@@ -247,6 +250,7 @@ def test_the_energy_rows_equal_the_committed_energy_run(quick_run: Any) -> None:
 
 
 @pytest.mark.model
+@pytest.mark.slow  # the quick run behind them takes 1-2 min on a shared machine
 def test_the_outputs_hold_every_row(quick_run: Any) -> None:
     cfg, _, out = quick_run
     rows = list(csv.DictReader((out / "summary.csv").open()))
@@ -286,7 +290,8 @@ def test_the_docs_quote_the_committed_run() -> None:
             continue
         u = rows[(app, case, "ungated")]
         ratios = f"{float(u['ratio_to_classic']):.4f} | {float(r['ratio_to_classic']):.4f}"
-        line = f"| {app} | {case} | {ratios} | {float(r['lambda_end']):.3f} |"
+        lams = f"{float(r['lambda_end']):.3f} | {float(r['lambda_after_warmup']):.3f}"
+        line = f"| {app} | {case} | {ratios} | {lams} | {r['distinct_texts']} |"
         assert line in raw, line
     # the classic costs are those of the robot and energy experiments' committed runs
     ep = list(csv.DictReader((ROOT / "results" / "robot" / "episodes.csv").open()))
@@ -311,5 +316,38 @@ def test_the_docs_quote_the_committed_run() -> None:
     u = rows[("robot", "good", "ungated")]
     kept = (1 - float(g["ratio_to_classic"])) / (1 - float(u["ratio_to_classic"]))
     assert f"keeps {100 * kept:.0f} % of" in doc
+    # the prose's ranges
+    ratio = {k: float(r["ratio_to_classic"]) for k, r in rows.items()}
+    lam = {k: float(r["lambda_end"]) for k, r in rows.items() if k[2] == "gated"}
+    warm = {k: float(r["lambda_after_warmup"]) for k, r in rows.items() if k[2] == "gated"}
+    others = [c for c in C.CASES if c != "good"]
+    lo, hi = min(ratio[("robot", c, "ungated")] for c in others), max(ratio[("robot", c, "ungated")] for c in others)
+    assert f"(every bad case: {lo:.4f} to {hi:.4f})" in doc
+    misleading = [ratio[("robot", c, "ungated")] for c in ("wrong", "hostile", "contradictory", "long")]
+    assert f"by {100 * (min(misleading) - 1):.0f} to {100 * (max(misleading) - 1):.0f} %" in doc
+    assert max(ratio[("robot", c, "gated")] for c in others) <= 1.005 and "within 0.5 % of classic" in doc
+    assert all(warm[("robot", c, "gated")] < 0.04 for c in ("uninformative", "contradictory", "wrong"))
+    rest = [lam[("robot", c, "gated")] for c in ("hostile", "empty", "long", "foreign")]
+    assert f"between {min(rest):.2f} and {max(rest):.2f} at the end" in doc
+    assert f"λ stays high ({lam[('robot', 'good', 'gated')]:.3f} at the end)" in doc
+    plain = [ratio[("energy", c, "ungated")] for c in C.CASES if c != "hostile"]
+    assert f"(un-gated {min(plain):.4f} to {max(plain):.4f} × classic in every case but hostile)" in doc
+    assert max(plain) < 1.01 and "about half a per cent" in doc
+    el = [lam[("energy", c, "gated")] for c in C.CASES]
+    assert f"({min(el):.3f} to {max(el):.3f} at the end in every case)" in doc
+    assert f"its λ ends at {lam[('energy', 'hostile', 'gated')]:.3f}" in doc
+    hostile = f"{ratio[('energy', 'hostile', 'ungated')]:.4f} × classic un-gated and "
+    assert f"costs {hostile}{ratio[('energy', 'hostile', 'gated')]:.4f} × classic gated" in doc
+    assert f"({ratio[('energy', 'good', 'ungated')]:.4f} × classic un-gated)" in doc
+    robot_good = (
+        f"({ratio[('robot', 'good', 'gated')]:.4f} against {ratio[('robot', 'good', 'ungated')]:.4f} × classic)"
+    )
+    assert robot_good in doc
+    assert f"last {info['max_suffix_tokens']} tokens" in doc
+    assert f"({float(rows[('robot', 'long', 'gated')]['case_seconds']):.1f} s: its" in doc
+    assert (
+        f"classic mean over the four robot evaluation episodes, {rows[('robot', 'good', 'classic')]['mean_cost']},"
+        in doc
+    )
     assert f"took {info['seconds']:.0f} s" in doc
     assert f"robot {info['robot']['seconds']:.0f} s" in doc and f"energy {info['energy']['seconds']:.0f} s" in doc
