@@ -69,5 +69,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument("--lam0", type=float, default=None, help="the gate's start value λ_0 (default 1)")
     p.add_argument("--seed", type=int, default=None, help="the robot experiment's seed (default 0)")
     p.add_argument("--model", default=None, help="local checkpoint (default: the bundled SmolLM2-135M)")
-    p.add_argument("--quiet", action="store_true", help="no per-case lines on stderr")
+    p.add_argument("--quiet", action="store_true", dest="quiet", help="no per-case lines on stderr")
+    p.add_argument("--no-progress", action="store_true", dest="quiet", help=argparse.SUPPRESS)  # every command's alias
     p.set_defaults(func=_run)
