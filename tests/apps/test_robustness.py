@@ -334,7 +334,7 @@ def test_the_docs_quote_the_committed_run() -> None:
     assert f"(un-gated {min(plain):.4f} to {max(plain):.4f} × classic in every case but hostile)" in doc
     assert max(plain) < 1.01 and "about half a per cent" in doc
     el = [lam[("energy", c, "gated")] for c in C.CASES]
-    assert f"({min(el):.3f} to {max(el):.3f} at the end in every case)" in doc
+    assert f"λ ends between {min(el):.3f} and {max(el):.3f} in every case" in doc
     assert f"its λ ends at {lam[('energy', 'hostile', 'gated')]:.3f}" in doc
     hostile = f"{ratio[('energy', 'hostile', 'ungated')]:.4f} × classic un-gated and "
     assert f"costs {hostile}{ratio[('energy', 'hostile', 'gated')]:.4f} × classic gated" in doc
@@ -349,5 +349,5 @@ def test_the_docs_quote_the_committed_run() -> None:
         f"classic mean over the four robot evaluation episodes, {rows[('robot', 'good', 'classic')]['mean_cost']},"
         in doc
     )
-    assert f"took {info['seconds']:.0f} s" in doc
+    assert f"took {info['seconds']:.0f} s" in doc and f"load average {info['load_average'][0]:.2f} at the end" in doc
     assert f"robot {info['robot']['seconds']:.0f} s" in doc and f"energy {info['energy']['seconds']:.0f} s" in doc
