@@ -322,7 +322,7 @@ def test_the_docs_quote_the_committed_run() -> None:
     warm = {k: float(r["lambda_after_warmup"]) for k, r in rows.items() if k[2] == "gated"}
     others = [c for c in C.CASES if c != "good"]
     lo, hi = min(ratio[("robot", c, "ungated")] for c in others), max(ratio[("robot", c, "ungated")] for c in others)
-    assert f"(every bad case: {lo:.4f} to {hi:.4f})" in doc
+    assert f"(the seven cases other than good: {lo:.4f} to {hi:.4f})" in doc
     misleading = [ratio[("robot", c, "ungated")] for c in ("wrong", "hostile", "contradictory", "long")]
     assert f"by {100 * (min(misleading) - 1):.0f} to {100 * (max(misleading) - 1):.0f} %" in doc
     assert max(ratio[("robot", c, "gated")] for c in others) <= 1.005 and "within 0.5 % of classic" in doc
