@@ -17,7 +17,7 @@ from .experiments import costs
 
 __all__ = ["build_parser", "main"]
 
-_EXPERIMENTS = ("robot", "energy", "theory")
+_EXPERIMENTS = ("robot", "energy", "theory", "reading")
 
 
 def build_parser() -> argparse.ArgumentParser:
