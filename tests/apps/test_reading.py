@@ -30,6 +30,7 @@ from instructmpc.experiments.reading.families import ENERGY_FAMILIES, ROBOT_CALM
 from instructmpc.experiments.robot import texts as T
 from instructmpc.experiments.robot.scenarios import SCENARIO_NAMES, STRENGTHS, TIMINGS
 from instructmpc.l2d.evaluation import accuracy, brier_score, expected_calibration_error, log_loss, reading_scores
+from tests.helpers.paths import DOCS, ROOT
 
 _DESCR = {n: f"about {n}" for n in SCENARIO_NAMES}
 
@@ -284,3 +285,111 @@ def test_cli_help_lists_reading(capsys) -> None:  # type: ignore[no-untyped-def]
     with pytest.raises(SystemExit):
         main(["--help"])
     assert "reading" in capsys.readouterr().out
+
+
+# -- the write-up quotes the committed run ---------------------------------------------------------
+_DOC_MODELS = {"SmolLM2-135M": "SmolLM2-135M-Instruct", "Gemma-3 270M": "gemma-3-270m-q4_k_m"}
+#: table marker in docs/results-reading.md -> (app, the (module, column) of each value cell)
+_DOC_TABLES: dict[str, tuple[str, list[tuple[str, str]]]] = {
+    "**Robot: accuracy**": (
+        "robot",
+        [
+            ("direction", "gust_accuracy"),
+            ("direction", "calm_accuracy"),
+            ("timing", "accuracy"),
+            ("strength", "accuracy"),
+            ("joint", "gust_accuracy"),
+            ("joint", "accuracy"),
+        ],
+    ),
+    "**Robot: calibration**": (
+        "robot",
+        [(m, c) for m in ("direction", "joint") for c in ("log_loss", "brier", "ece")],
+    ),
+    "**Energy**": (
+        "energy",
+        [
+            ("weather", "accuracy"),
+            ("event", "accuracy"),
+            ("event", "calm_accuracy"),
+            ("joint", "accuracy"),
+            ("joint", "log_loss"),
+            ("joint", "brier"),
+            ("joint", "ece"),
+        ],
+    ),
+}
+_RESULTS = ROOT / "results" / "reading"
+
+
+def _doc_table(raw: str, marker: str) -> list[list[str]]:
+    """The cells of the first table after ``marker`` (header and separator dropped)."""
+    lines = raw[raw.index(marker) :].splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("|"))
+    table = []
+    for line in lines[start + 2 :]:
+        if not line.startswith("|"):
+            break
+        table.append([c.strip().strip("*") for c in line.strip().strip("|").split("|")])
+    return table
+
+
+def _committed() -> dict[tuple[str, str, str, str], dict[str, str]]:
+    return {(r["app"], r["model"], r["reader"], r["module"]): r for r in _rows(_RESULTS / "reading.csv")}
+
+
+def _two(value: str) -> str:
+    return f"{float(value):.2f}" if value != "" else "–"
+
+
+def test_the_docs_quote_the_committed_results() -> None:
+    raw = (DOCS / "results-reading.md").read_text()
+    doc = " ".join(raw.split())
+    rows = _committed()
+    for marker, (app, cols) in _DOC_TABLES.items():
+        table = _doc_table(raw, marker)
+        assert len(table) == len({(m, r) for a, m, r, _ in rows if a == app})  # every model x reader
+        assert sum("(default)" in row[1] for row in table) == 1  # the table says which reader is the default
+        for model, reader_cell, *cells in table:
+            reader = reader_cell.replace(" (default)", "")
+            for (module, col), cell in zip(cols, cells, strict=True):
+                assert cell == _two(rows[(app, _DOC_MODELS[model], reader, module)][col]), (marker, model, reader, col)
+    # the targets of issue 17, item 5
+    smol = "SmolLM2-135M-Instruct"
+    best_direction = max(
+        (rows[("robot", smol, r, "direction")] for r in BASE_READERS if ("robot", smol, r, "direction") in rows),
+        key=lambda r: float(r["gust_accuracy"]),
+    )
+    rounds = sorted(r for a, m, r, _ in rows if a == "robot" and m == smol and r.startswith("round-"))
+    last = rows[("robot", smol, rounds[-1], "joint")]
+    for quoted in (
+        f"direction at gust steps {_two(best_direction['gust_accuracy'])} ({best_direction['reader']})",
+        f"calm accuracy {_two(best_direction['calm_accuracy'])}",
+        f"joint accuracy at gust steps after {rounds[-1]}: {_two(last['gust_accuracy'])}",
+    ):
+        assert quoted in doc, quoted
+    channel_calm = float(rows[("robot", smol, "channel", "direction")]["calm_accuracy"])
+    assert f"calls {1 - channel_calm:.2f} of the calm contexts a gust" in doc
+    assert f"which the channel reader produces for {1 - channel_calm:.2f} of the calm contexts" in doc
+    families = {
+        (r["reader"], r["family"]): r
+        for r in _rows(_RESULTS / "families.csv")
+        if r["app"] == "robot" and r["model"] == smol and r["module"] == "direction"
+    }
+    table = _doc_table(raw, "**Robot: direction accuracy per family**")
+    assert [row[0] for row in table] == [*ROBOT_GUST_FAMILIES, *ROBOT_CALM_FAMILIES]
+    for family, contexts, *cells in table:
+        assert contexts == families[("direct", family)]["contexts"]
+        for reader, cell in zip(("direct", "channel", "round-3"), cells, strict=True):
+            assert cell == _two(families[(reader, family)]["accuracy"]), (family, reader)
+    info = json.loads((_RESULTS / "run.json").read_text())
+    assert f"took {info['seconds']:.0f} s" in doc
+    assert (
+        f"load average {info['load_average'][0]:.2f} at the start and {info['load_average'][1]:.2f} at the end" in doc
+    )
+    assert info["contexts"] == {"robot": 224, "energy": 224} and info["config"]["limit"] is None
+    for part in info["parts"]:
+        if part.get("part") == "load" or part.get("reader") in ("direct", "channel"):
+            label = next(k for k, v in _DOC_MODELS.items() if v == part["model"])
+            what = "load" if part.get("part") == "load" else f"{part['app']} {part['reader']}"
+            assert f"| {label} | {what} | {part['seconds']:.0f} |" in raw, (label, what)
