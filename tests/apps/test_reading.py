@@ -10,6 +10,7 @@ import itertools
 import json
 import math
 import re
+import sys
 
 import numpy as np
 import pytest
@@ -279,6 +280,14 @@ def test_cli_bad_arguments_are_one_line(args: list[str], option: str, capsys, tm
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and err[0].startswith(f"instructmpc reading: error: {option}: "), err
     assert not any(tmp_path.iterdir())  # nothing written
+
+
+@pytest.mark.parametrize(("module", "extra"), [("matplotlib", "plots"), ("torch", "llm")])
+def test_cli_missing_extra_is_one_line(module: str, extra: str, capsys, tmp_path, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    monkeypatch.setitem(sys.modules, module, None)  # `import module` now fails as if not installed
+    assert main(["reading", "--no-rounds", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and f"needs the `{extra}` extra" in err, err
 
 
 def test_cli_help_lists_reading(capsys) -> None:  # type: ignore[no-untyped-def]

@@ -27,6 +27,7 @@ __all__ = ["register"]
 
 
 def _cmd(args: argparse.Namespace) -> int:
+    from ...errors import require_extra
     from .runner import BUNDLED, ReadingConfig, run
 
     models = (BUNDLED, *args.model)
@@ -41,6 +42,8 @@ def _cmd(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         threads=args.threads,
     )
+    for module, extra in (("matplotlib", "plots"), ("torch", "llm"), ("transformers", "llm")):
+        require_extra(module, extra)  # before any model is loaded: one line naming the extra
     run(config, Path(args.out))
     return 0
 
