@@ -66,13 +66,14 @@ class AppBenchmark:
     calm_module: str
 
     def subset(self, limit: int | None) -> AppBenchmark:
-        """The first contexts of each kind (``limit`` gust or weather-labelled rows, ``limit``
-        calm rows), for quick runs; ``None``: all."""
+        """``limit`` calm and ``limit`` other contexts, evenly spaced in the fixed order (so
+        they spread over the families and labels), for quick runs; ``None``: all."""
         if limit is None:
             return self
         keep = np.zeros(len(self.texts), dtype=bool)
         for kind in (self.calm, ~self.calm):
-            keep[np.flatnonzero(kind)[:limit]] = True
+            rows = np.flatnonzero(kind)
+            keep[rows[np.unique(np.linspace(0, len(rows) - 1, min(limit, len(rows))).round().astype(int))]] = True
         idx = np.flatnonzero(keep)
         return AppBenchmark(
             self.app,

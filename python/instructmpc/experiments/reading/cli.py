@@ -73,7 +73,12 @@ def register(subparsers: Any) -> None:
     p.add_argument("--no-rounds", action="store_true", help="skip the committed runs' DPO rounds")
     p.add_argument("--robot-adapters", default="results/robot/run/adapters", help="the robot run's adapters")
     p.add_argument("--energy-adapters", default="results/energy/loop/adapters", help="the energy run's adapters")
-    p.add_argument("--limit", type=int, default=None, help="per application, the first N calm and N other contexts")
+    p.add_argument(
+        "--limit",
+        type=int,
+        default=None,
+        help="per application, N calm and N other contexts, evenly spaced (quick runs)",
+    )
     p.add_argument("--batch-size", type=int, default=16, help="contexts per forward pass (default 16)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     p.set_defaults(func=_cmd)

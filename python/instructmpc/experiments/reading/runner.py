@@ -52,8 +52,8 @@ class ReadingConfig:
         rounds: also read after each committed DPO round (bundled model only: the adapters were
             trained on it).
         robot_adapters, energy_adapters: directories of the committed runs' ``round-NNNN`` adapters.
-        limit: per application, the first ``limit`` calm and ``limit`` other contexts (quick runs);
-            ``None``: all.
+        limit: per application, ``limit`` calm and ``limit`` other contexts, evenly spaced
+            (quick runs; :meth:`AppBenchmark.subset`); ``None``: all.
         batch_size: contexts per forward pass.
         threads: torch threads.
     """
