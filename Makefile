@@ -119,9 +119,9 @@ $(GEMMA_GGUF):
 reading: build $(GEMMA_GGUF)
 	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 INSTRUCTMPC_TORCH_THREADS=1 $(PY) -m instructmpc reading \
 		--model $(GEMMA_GGUF) --channel bundled --threads 1 --out results/reading
-	# Gemma's channel readers, in a run of their own (its direct readers again, as a check)
-	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 INSTRUCTMPC_TORCH_THREADS=1 $(PY) -c "from instructmpc.experiments.reading \
-		import ReadingConfig, run; run(ReadingConfig(models=('$(GEMMA_GGUF)',), rounds=False), 'results/reading/gemma-channel')"
+	# both models with every reader on 32 contexts per application (Gemma's channel readers do not fit the full run)
+	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 INSTRUCTMPC_TORCH_THREADS=1 $(PY) -m instructmpc reading \
+		--model $(GEMMA_GGUF) --no-rounds --limit 16 --threads 1 --out results/reading/subset
 
 clean:
 	rm -rf dist target $(VENV)

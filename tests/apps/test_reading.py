@@ -329,6 +329,9 @@ _DOC_TABLES: dict[str, tuple[str, list[tuple[str, str]]]] = {
     ),
 }
 _RESULTS = ROOT / "results" / "reading"
+_SUBSET = _RESULTS / "subset"  # both models with every reader on 32 contexts per application
+#: the subset run's tables: marker -> the main table whose columns they have
+_SUBSET_TABLES = {"**Subset: robot**": "**Robot: accuracy**", "**Subset: energy**": "**Energy**"}
 
 
 def _doc_table(raw: str, marker: str) -> list[list[str]]:
@@ -343,8 +346,16 @@ def _doc_table(raw: str, marker: str) -> list[list[str]]:
     return table
 
 
-def _committed() -> dict[tuple[str, str, str, str], dict[str, str]]:
-    return {(r["app"], r["model"], r["reader"], r["module"]): r for r in _rows(_RESULTS / "reading.csv")}
+def _committed(root=_RESULTS) -> dict[tuple[str, str, str, str], dict[str, str]]:  # type: ignore[no-untyped-def]
+    return {(r["app"], r["model"], r["reader"], r["module"]): r for r in _rows(root / "reading.csv")}
+
+
+def _check_table(table: list[list[str]], rows, app: str, cols: list[tuple[str, str]], marker: str) -> None:  # type: ignore[no-untyped-def]
+    assert len(table) == len({(m, r) for a, m, r, _ in rows if a == app})  # every model x reader
+    for model, reader_cell, *cells in table:
+        reader = reader_cell.replace(" (default)", "")
+        for (module, col), cell in zip(cols, cells, strict=True):
+            assert cell == _two(rows[(app, _DOC_MODELS[model], reader, module)][col]), (marker, model, reader, col)
 
 
 def _two(value: str) -> str:
@@ -357,12 +368,19 @@ def test_the_docs_quote_the_committed_results() -> None:
     rows = _committed()
     for marker, (app, cols) in _DOC_TABLES.items():
         table = _doc_table(raw, marker)
-        assert len(table) == len({(m, r) for a, m, r, _ in rows if a == app})  # every model x reader
         assert sum("(default)" in row[1] for row in table) == 1  # the table says which reader is the default
-        for model, reader_cell, *cells in table:
-            reader = reader_cell.replace(" (default)", "")
-            for (module, col), cell in zip(cols, cells, strict=True):
-                assert cell == _two(rows[(app, _DOC_MODELS[model], reader, module)][col]), (marker, model, reader, col)
+        _check_table(table, rows, app, cols, marker)
+    subset = _committed(_SUBSET)
+    for marker, like in _SUBSET_TABLES.items():
+        app, cols = _DOC_TABLES[like]
+        _check_table(_doc_table(raw, marker), subset, app, cols, marker)
+    s_info = json.loads((_SUBSET / "run.json").read_text())
+    assert s_info["config"]["rounds"] is False and s_info["config"]["limit"] == 16
+    assert s_info["contexts"] == {"robot": 32, "energy": 32} and f"the subset run took {s_info['seconds']:.0f} s" in doc
+    for part in s_info["parts"]:
+        if part.get("reader") in ("direct", "channel"):
+            label = next(k for k, v in _DOC_MODELS.items() if v == part["model"])
+            assert f"| {label} | {part['app']} {part['reader']} (subset) | {part['seconds']:.0f} |" in raw
     # the targets of issue 17, item 5
     smol = "SmolLM2-135M-Instruct"
     best_direction = max(
